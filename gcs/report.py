@@ -235,6 +235,25 @@ def compute(rec: Recording, scenario: Scenario, wall_time_s: float | None = None
                     "max_over_l": float(post.max() / slot.l_m) if post.size else None,
                 },
             }
+        # The V as a whole: assembled after the obstacles once its last follower has re-formed;
+        # from then to the goal every follower must hold its slot (a follower that re-formed
+        # early is otherwise charged for the room it makes for the others still joining).
+        t_res = [v["reassembled_s"] for v in formation.values()]
+        t_formed = (max(t_res) if t_res and all(t is not None for t in t_res) else None)
+        t_end = time_to_goal if time_to_goal is not None else math.inf
+        for slot in f.slots:
+            key = str(slot.uav_id)
+            if key not in formation:
+                continue
+            _, e, _ = series["formation"][slot.uav_id]
+            win = (e[(tc >= t_formed) & (tc <= t_end)] if t_formed is not None
+                   and t_formed <= t_end else np.array([]))
+            formation[key]["after_formation"] = {
+                "from_s": t_formed,
+                "mean": float(win.mean()) if win.size else None,
+                "max": float(win.max()) if win.size else None,
+                "max_over_l": float(win.max() / slot.l_m) if win.size and slot.l_m else None,
+            }
 
     # Tracking: each DMPC step's reference point against the truth at that step's time.
     track_err: list[float] = []

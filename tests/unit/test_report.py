@@ -158,3 +158,16 @@ def test_tracking_and_dmpc_numbers(summary):
     assert ms["p50"] == pytest.approx(15.0) and ms["max"] == pytest.approx(20.0)
     assert ms["p99"] == pytest.approx(20.0)
     assert summary["dmpc_fallbacks"] == 2 + 1
+
+
+def test_formation_error_after_the_whole_formation_assembled(summary):
+    fe = summary["formation_error_m"]["1"]
+    # One follower: the V is formed when it re-forms after the obstacle. It is last within
+    # CLEAR_M = 300 m of the zone's edge (centre 1500 N 10 E, radius 20) to t = 63, and
+    # re-forms there at once (E = 5). The window runs to the goal at t = 96 (34 samples) and
+    # takes in the 97 m of t = 70.
+    win = fe["after_formation"]
+    assert win["from_s"] == fe["reassembled_s"] == 63.0
+    assert win["max"] == pytest.approx(97.0, abs=0.03)
+    assert win["max_over_l"] == pytest.approx(0.97, abs=0.001)
+    assert win["mean"] == pytest.approx((33 * 5.0 + 97.0) / 34, abs=0.03)
