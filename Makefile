@@ -39,5 +39,24 @@ check-docs: setup
 	@$(VENV)/bin/aeroswarm params --markdown | diff -u docs/params.md - \
 	  || (echo "docs/params.md is stale: run 'make docs'"; exit 1)
 
+# Fuzzing: the hypothesis fuzz tests with many more examples, then each atheris (libFuzzer)
+# target for FUZZ_TIME seconds. Crashing inputs land in runs/fuzz/crash-*; keep each as an
+# @example in tests/fuzz. The corpus grows in runs/fuzz/corpus/ from run to run.
+FUZZ_TIME     ?= 60
+FUZZ_EXAMPLES ?= 2000
+FUZZ_TARGETS  ?= codec server ground autopilot_hil wire
+fuzz: setup
+	$(PY) -m pip install -q -e '.[fuzz]'
+	FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(PY) -m pytest -q -p no:cacheprovider tests/fuzz
+	@for t in $(FUZZ_TARGETS); do \
+	  mkdir -p runs/fuzz/corpus/$$t; \
+	  seeds=$$( [ -d tests/fuzz/seeds/$$t ] && echo tests/fuzz/seeds/$$t ); \
+	  echo "atheris $$t: $(FUZZ_TIME) s (log runs/fuzz/$$t.log)"; \
+	  $(PY) tests/fuzz/atheris_mavlink.py $$t -max_total_time=$(FUZZ_TIME) \
+	    -artifact_prefix=runs/fuzz/ runs/fuzz/corpus/$$t $$seeds > runs/fuzz/$$t.log 2>&1 \
+	    || { tail -n 40 runs/fuzz/$$t.log; exit 1; }; \
+	  grep '^Done' runs/fuzz/$$t.log; \
+	done
+
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache .hypothesis

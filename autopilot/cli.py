@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
 from types import FrameType
+from typing import Any
 
 from autopilot.errors import AeroswarmError, ConfigError
 
@@ -83,7 +85,27 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", help="take origin, starts, wind, seed and [params.sim] from "
                    "this file (the flags above then only add to it)")
     p.add_argument("--report-json", help="write the run report as JSON here")
+    p.add_argument("--aircraft", type=_id_ranges, metavar="IDS",
+                   help="with --scenario: own only these aircraft, e.g. 0-49 or 0,3,5-9 (the "
+                        "swarm split over several worlds; docs/architecture.md)")
+    p.add_argument("--stop-file", metavar="PATH",
+                   help="several worlds: where the goal's world writes the stop step for the "
+                        "others (the launcher removes it before a run)")
     p.set_defaults(func=_run_sim)
+
+
+def _id_ranges(text: str) -> list[int]:
+    """``0-3,7`` -> [0, 1, 2, 3, 7]."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, sep, hi = part.partition("-")
+            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want ids like 0-49 or 0,3,5-9, got {text!r}") from None
+    if not out or len(set(out)) != len(out) or min(out) < 0:
+        raise argparse.ArgumentTypeError(f"want distinct ids >= 0, got {text!r}")
+    return sorted(out)
 
 
 def _run_sim(args: argparse.Namespace) -> int:
@@ -124,15 +146,23 @@ def _run_sim(args: argparse.Namespace) -> int:
 
 
 def _run_sim_scenario(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from autopilot.params import ParamStore
     from autopilot.scenario import load
     from sim.airframe import InitialCondition, WindConfig
     from sim.world import PARAMS, WorldConfig
 
     sc = load(args.scenario)
+    ids = args.aircraft if args.aircraft is not None else list(range(sc.n))
+    if ids[-1] >= sc.n:
+        raise ConfigError(f"--aircraft: id {ids[-1]} is not in {args.scenario} (ids 0..{sc.n - 1})")
     ics = [InitialCondition((u.position_ne_m[0], u.position_ne_m[1], -u.altitude_m),
                             u.heading_deg, 0.0 if u.on_ground else u.airspeed_m_s, u.on_ground)
-           for u in sc.uavs]
+           for u in (sc.uavs[i] for i in ids)]
+    # The world indexes its own airframes 0..len(ids)-1: faults follow their aircraft.
+    faults = tuple(replace(f, aircraft=ids.index(f.aircraft)) for f in sc.faults
+                   if f.aircraft in ids)
     w = sc.wind
     cfg = WorldConfig(
         origin=sc.origin, initial=ics,
@@ -143,6 +173,7 @@ def _run_sim_scenario(args: argparse.Namespace) -> int:
         truth_udp=_addr(args.truth_udp, "--truth-udp") if args.truth_udp else None,
         stop_at_goal=(sc.formation.leader_id, sc.goal_ne_m[0], sc.goal_ne_m[1],
                       sc.stop.goal_radius_m, sc.stop.after_goal_s) if sc.stop.on_goal else None,
+        faults=faults, ids=ids, stop_file=args.stop_file,
     )
     if args.duration is None:
         args.duration = sc.stop.max_time_s
@@ -158,8 +189,9 @@ def _fly_world(cfg, args: argparse.Namespace) -> int:  # type: ignore[no-untyped
     on_stop_signals(world.stop)
     log = logging.getLogger("aeroswarm.sim")
     n = len(cfg.initial)
-    log.info("world: %d airframes, HIL on tcp %s:%d-%d, %d Hz", n, cfg.host,
-             cfg.base_port, cfg.base_port + n - 1, world.rate_hz)
+    log.info("world: %d airframes (aircraft %d-%d), HIL on tcp %s:%d-%d, %d Hz", n,
+             world.ids[0], world.ids[-1], cfg.host, cfg.base_port + world.ids[0],
+             cfg.base_port + world.ids[-1], world.rate_hz)
     try:
         world.run(args.duration)
     finally:
@@ -171,7 +203,8 @@ def _fly_world(cfg, args: argparse.Namespace) -> int:  # type: ignore[no-untyped
                      rep.real_time_factor, rep.stopped_by, rep.bad_frames)
             if args.report_json:
                 with open(args.report_json, "w") as f:
-                    json.dump({**rep.__dict__, "real_time_factor": rep.real_time_factor}, f,
+                    json.dump({**rep.__dict__, "real_time_factor": rep.real_time_factor,
+                               "aircraft": world.ids}, f,
                               indent=1)
     return 0
 
@@ -198,6 +231,9 @@ def _add_autopilot(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--param-file", help="load parameters from / save sets to this JSON file")
     p.add_argument("--report-json", help="write the run's counters and estimator errors here")
     p.add_argument("--ready-file", help="touch this file once its links are bound (launchers)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing on with this aircraft's key file (mode 0600; "
+                        "`aeroswarm keygen`); SETUP_SIGNING saves a new key here")
     p.set_defaults(func=_run_autopilot)
 
 
@@ -235,8 +271,14 @@ def _run_autopilot(args: argparse.Namespace) -> int:
     extra = tuple(_addr(a, "--gcs-also") for a in args.gcs_also)
     cfgs = [replace(c, default_peers=c.default_peers + extra) if c.name == "gcs" else c
             for c in cfgs]
+    signing = None
+    if args.signing_key:
+        from autopilot.mavlink.signing import Signing, allow_read_only
+
+        signing = Signing.from_file(Path(args.signing_key), allow_read_only(params))
     links = UdpLinks(cfgs)
-    ap = Autopilot(i, params, origin, Path(args.param_file) if args.param_file else None)
+    ap = Autopilot(i, params, origin, Path(args.param_file) if args.param_file else None,
+                   signing=signing)
     proc = AutopilotProcess(ap, (args.sim_host, args.sim_base_port + i), links)
     on_stop_signals(proc.stop)
     if args.ready_file:
@@ -266,6 +308,9 @@ def _add_companion(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--swarm", default="aeroswarm", help="the swarm's Zenoh key prefix")
     p.add_argument("--param", "-p", type=_kv, action="append", default=[], metavar="NAME=VALUE")
     p.add_argument("--ready-file", help="touch this file once connected (for launchers)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="sign the link to the autopilot with its key file (the autopilot's "
+                        "--signing-key); unsigned frames from it are then dropped")
     p.set_defaults(func=_run_companion)
 
 
@@ -290,6 +335,10 @@ def _run_companion(args: argparse.Namespace) -> int:
                       formation=sc.formation, obstacles=sc.obstacles)
     link = CompanionLink(i, _addr(args.autopilot, "--autopilot") if args.autopilot
                          else ("127.0.0.1", 14540 + i))
+    if args.signing_key:
+        from autopilot.mavlink.signing import Signing
+
+        link.codec.attach_signing(Signing.from_file(Path(args.signing_key)))
     bus = SwarmBus(args.swarm, i, connect=args.zenoh_connect or [DEFAULT_ROUTER],
                    config_file=args.zenoh_config)
     comp = Companion(i, params, mission, link, bus)
@@ -348,6 +397,15 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="where every autopilot sends GCS telemetry (QGroundControl's port)")
     p.add_argument("--duration", type=float, default=None, help="cap the simulated time (s)")
     p.add_argument("--swarm", default="aeroswarm", help="the swarm's Zenoh key prefix")
+    p.add_argument("--worlds", type=int, default=1,
+                   help="split the airframes over this many world processes (one core each)")
+    p.add_argument("--hosts", metavar="FILE",
+                   help="a host plan (docs/deploy.md): fly only --host's share of a swarm "
+                        "spread over several machines joined by Zenoh routers")
+    p.add_argument("--host", metavar="NAME", help="with --hosts: which host this one is")
+    p.add_argument("--signing-keys", metavar="DIR",
+                   help="MAVLink 2 signing: aircraft i's autopilot and companion use DIR/ap<i>.key "
+                        "(made, mode 0600, when missing; docs/mavlink.md)")
     p.set_defaults(func=_run_run)
 
 
@@ -364,14 +422,29 @@ def _default_scenario() -> str:
 def _run_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from gcs import hosts
     from gcs.launcher import Launcher, Ports
 
-    launcher = Launcher(args.scenario or _default_scenario(), Path(args.out), speed=args.speed,
+    scenario = args.scenario or _default_scenario()
+    plan = None
+    if args.hosts:
+        from autopilot.scenario import load
+
+        if not args.host:
+            raise ConfigError("--hosts: name this host with --host NAME")
+        plan = hosts.load(args.hosts, load(scenario).n)
+    launcher = Launcher(scenario, Path(args.out), speed=args.speed,
                         ports=Ports(args.port_offset, args.gcs_port), swarm=args.swarm,
-                        duration_s=args.duration)
+                        duration_s=args.duration, worlds=args.worlds, host_plan=plan,
+                        host=args.host,
+                        signing_keys=Path(args.signing_keys) if args.signing_keys else None)
     on_stop_signals(launcher.stop)
     res = launcher.run()
     s = res.summary
+    if not launcher.records:
+        print(f"run: host {args.host}: aircraft {launcher.aircraft} flown; the report is on "
+              f"the recorder's host")
+        return 0
     print(f"run: {s.get('scenario')} seed {s.get('seed')}: {s.get('sim_time_s')} s simulated "
           f"in {s.get('wall_time_s'):.1f} s (x{s.get('real_time_factor'):.1f}); goal reached: "
           f"{s.get('goal_reached')}; obstacle violations {s.get('obstacle_violations')}, "
@@ -381,6 +454,53 @@ def _run_run(args: argparse.Namespace) -> int:
     for png in sorted(res.out_dir.glob("*.png")):
         print(f"run: figure   {png}")
     return 0
+
+
+def _add_chaos(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("chaos", help="fly a scenario with a fault schedule (gcs/chaos.py): "
+                                     "kills, restarts, floods, sensor faults; summary + faults")
+    p.add_argument("scenario", help="scenario file (its [[faults]] are injected too)")
+    p.add_argument("--faults", default=None, metavar="FILE",
+                   help="a TOML file of [[faults]] tables to add (docs/scenarios.md)")
+    p.add_argument("--out", default="runs/chaos", help="directory for the MCAP and summary")
+    p.add_argument("--port-offset", type=int, default=0,
+                   help="add this to every port except the GCS port")
+    p.add_argument("--gcs-port", type=int, default=14550,
+                   help="the GCS port; the fault layer listens there (it is the operator)")
+    p.add_argument("--duration", type=float, default=None, help="cap the simulated time (s)")
+    p.add_argument("--swarm", default="aeroswarm", help="the swarm's Zenoh key prefix")
+    p.set_defaults(func=_run_chaos)
+
+
+def _run_chaos(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from gcs.chaos import ChaosLauncher
+    from gcs.launcher import Ports
+
+    launcher = ChaosLauncher(args.scenario, Path(args.out), faults_path=args.faults,
+                             ports=Ports(args.port_offset, args.gcs_port), swarm=args.swarm,
+                             duration_s=args.duration)
+    on_stop_signals(launcher.stop)
+    res = launcher.run()
+    s: dict[str, Any] = dict(res.summary)
+    fs: dict[str, Any] = s["faults"]
+    for f in fs["faults"]:
+        d = f["during"]
+        print(f"chaos: {f['kind']:15s} aircraft {f['aircraft']} at t = {f['start_s']:6.1f} s: "
+              f"min separation {d['min_separation_m']} m"
+              + (f", failsafe {f['failsafe_s']:.2f} s" if f.get("failsafe_s") is not None
+                 else ""))
+    print(f"chaos: crashes {fs['crashes']}, lost MCAP messages {fs['mcap_lost_messages']}, "
+          f"separation violations {s.get('separation_violations')}, obstacle violations "
+          f"{s.get('obstacle_violations')}")
+    print(f"chaos: summary {res.out_dir / 'summary.json'}")
+    ok = (fs["crashes"] == 0 and not fs["chaos_errors"] and s.get("separation_violations") == 0
+          and s.get("obstacle_violations") == 0)
+    if not ok:
+        print(json.dumps({k: fs[k] for k in ("crashed", "chaos_errors")}))
+    return 0 if ok else 1
 
 
 def _gcs_adders(sub: argparse._SubParsersAction) -> None:
@@ -394,6 +514,41 @@ def _gcs_adders(sub: argparse._SubParsersAction) -> None:
             logging.getLogger("aeroswarm").debug("%s unavailable: %s", name, exc)
             continue
         mod.add_parser(sub)
+
+
+# -- gen-scenario ------------------------------------------------------------------------------
+def _add_gen_scenario(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("gen-scenario", help="write a scenario for a large swarm: K V-shaped "
+                                            "groups, M obstacles (docs/scenarios.md)")
+    p.add_argument("--uavs", type=int, required=True, help="number of aircraft (1..255)")
+    p.add_argument("--formations", type=int, default=1, help="V-shaped groups abreast")
+    p.add_argument("--obstacles", type=int, default=0, help="obstacles between start and goal")
+    p.add_argument("--seed", type=int, default=0, help="seeds jitter, obstacles and the run")
+    p.add_argument("--spacing", type=float, default=100.0, help="spacing along a V's arm (m)")
+    p.add_argument("--group-gap", type=float, default=400.0, help="gap between groups (m)")
+    p.add_argument("--min-gap", type=float, default=60.0, help="least start separation (m)")
+    p.add_argument("--goal-distance", type=float, default=8000.0, help="goal north of start (m)")
+    p.add_argument("--name", default="", help="scenario name (default genN)")
+    p.add_argument("--out", default="-", help="file to write (default stdout)")
+    p.set_defaults(func=_run_gen_scenario)
+
+
+def _run_gen_scenario(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from autopilot.scenario import loads
+    from autopilot.scenario_gen import GenSpec, generate, to_toml
+
+    text = to_toml(generate(GenSpec(
+        uavs=args.uavs, formations=args.formations, obstacles=args.obstacles, seed=args.seed,
+        spacing_m=args.spacing, group_gap_m=args.group_gap, min_gap_m=args.min_gap,
+        goal_distance_m=args.goal_distance, name=args.name)))
+    loads(text, args.out)  # what we write must load
+    if args.out == "-":
+        sys.stdout.write(text)
+    else:
+        Path(args.out).write_text(text)
+    return 0
 
 
 # -- params ------------------------------------------------------------------------------------
@@ -416,8 +571,30 @@ def _run_params(args: argparse.Namespace) -> int:
     return 0
 
 
-ADDERS = [_add_sim, _add_autopilot, _add_companion, _add_router, _add_run, _gcs_adders,
-          _add_params]
+# -- keygen ------------------------------------------------------------------------------------
+def _add_keygen(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("keygen", help="write a MAVLink 2 signing key file (mode 0600)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the key file to create")
+    p.add_argument("--passphrase", help="derive the key as SHA-256 of this (as MAVProxy's "
+                   "`signing setup` and QGroundControl do); default: 32 random bytes")
+    p.add_argument("--force", action="store_true", help="overwrite an existing key file")
+    p.set_defaults(func=_run_keygen)
+
+
+def _run_keygen(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from autopilot.mavlink.signing import key_from_passphrase, new_key, write_key_file
+
+    key = key_from_passphrase(args.passphrase) if args.passphrase else new_key()
+    write_key_file(Path(args.out), key, overwrite=args.force)
+    print(f"keygen: wrote {args.out} (mode 0600)")
+    return 0
+
+
+ADDERS = [_add_sim, _add_autopilot, _add_companion, _add_router, _add_run, _add_chaos,
+          _gcs_adders,
+          _add_gen_scenario, _add_params, _add_keygen]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -436,11 +613,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    # AEROSWARM_PROFILE=FILE: profile the process's main thread with cProfile into FILE at exit
+    # (the stack benchmark's "where the time goes"; docs/performance.md).
+    prof_path = os.environ.get("AEROSWARM_PROFILE")
+    prof = None
+    if prof_path:
+        import cProfile
+
+        prof = cProfile.Profile()
+        prof.enable()
     try:
         return int(args.func(args))
     except AeroswarmError as exc:
         logging.getLogger("aeroswarm").error("%s", exc)
         return 2
+    finally:
+        if prof is not None and prof_path:
+            prof.disable()
+            prof.dump_stats(prof_path)
 
 
 if __name__ == "__main__":

@@ -605,6 +605,11 @@ class Commander:
         return self._gcs_lost or self._gps_lost_us is not None or self._fence_breached
 
     @property
+    def fence_breached(self) -> bool:
+        """The geofence is breached now (SYS_STATUS reports the GEOFENCE bit unhealthy)."""
+        return self._fence_breached
+
+    @property
     def setpoint(self) -> Setpoint | None:
         """The setpoint in force (the last accepted one)."""
         return self._setpoint

@@ -72,6 +72,8 @@ class Companion:
         self._first_step_us: int | None = None
         self._last_cmd: tuple[float, float] | None = None
         self._last_hb_us = -1_000_000_000
+        self._left_behind: set[int] = set()
+        """Live neighbours not waited for, since their plans stopped (see _await_neighbours)."""
 
     def stop(self) -> None:
         self._stop = True
@@ -144,8 +146,7 @@ class Companion:
             # Lockstep with the neighbours: their plans of the previous step were all sent
             # before anyone reached this step; wait until they are here (determinism).
             min_t = t_s - self.tau_us / 1e6 - 1e-6
-            if not self.bus.wait_for_plans(min_t, float(self.params["DMPC_NBR_WAIT_S"])):
-                self.stats.neighbour_timeouts += 1
+            self._await_neighbours(min_t)
         neighbours, stale = self._neighbours(t_s)
         step = self.planner.step(t_s, x, goal_ne_m=self.mission.goal_ne_m,
                                  neighbours=neighbours, obstacles=self.mission.obstacles,
@@ -157,6 +158,34 @@ class Companion:
         self.stats.steps += 1
         self.stats.step_ms.append(step.status.step_s * 1e3)
         self._next_us = st.time_us + self.tau_us - 1000
+
+    def _await_neighbours(self, min_t: float) -> None:
+        """Wait for every live neighbour's previous plan, except those left behind.
+
+        A neighbour that is alive but silent (its autopilot died, its link is cut) is waited for
+        once, DMPC_NBR_WAIT_S; then it is left behind, planned around as a stale neighbour, and
+        waited for again only once its plans are current again: one silent aircraft must not
+        stall the swarm at every step.
+        """
+        behind = self._left_behind
+
+        def ready(plans: dict[int, NeighbourPlan], live: set[int]) -> bool:
+            for u in live:
+                current = u in plans and plans[u].time_s >= min_t
+                if current:
+                    behind.discard(u)
+                elif u not in behind:
+                    return False
+            return True
+
+        if not self.bus.wait_for_plans(min_t, float(self.params["DMPC_NBR_WAIT_S"]), ready):
+            self.stats.neighbour_timeouts += 1
+            late = {u for u, p in self.bus.neighbours().items() if p.time_s < min_t}
+            late |= self.bus.alive() - {self.instance} - set(self.bus.neighbours())
+            log.warning("companion %d: no plan for t = %.2f s from %s within %g s; planning "
+                        "around them as stale neighbours", self.instance, min_t,
+                        sorted(late - behind), self.params["DMPC_NBR_WAIT_S"])
+            behind |= late
 
     def _neighbours(self, t_s: float) -> tuple[list[NeighbourPlan], int]:
         # The previous step's plans, never a faster neighbour's plan for this step.

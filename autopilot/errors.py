@@ -11,3 +11,7 @@ class ParamError(AeroswarmError):
 
 class ConfigError(AeroswarmError):
     """A scenario or configuration file is unusable; the message names the key and the problem."""
+
+
+class SigningError(ConfigError):
+    """A MAVLink signing key or key file is unusable; the message names the file and why."""

@@ -31,9 +31,11 @@ from autopilot.control.inner_loop import InnerLoop, InnerRef, Surfaces
 from autopilot.errors import AeroswarmError
 from autopilot.geo import GeoOrigin
 from autopilot.mavlink import server as server_mod
+from autopilot.mavlink import signing as signing_mod
 from autopilot.mavlink.codec import MavlinkCodec, frame_msgid
 from autopilot.mavlink.companion_link import COMPANION_COMPID
 from autopilot.mavlink.server import MavlinkServer
+from autopilot.mavlink.signing import Signing
 from autopilot.mavlink.udp import UdpLinks
 from autopilot.msg import ActuatorControls, GpsFix, ImuSample, TruthState, VehicleEstimate
 from autopilot.params import Param, ParamStore, ParamTable
@@ -53,7 +55,7 @@ PROCESS_PARAMS = (
 )
 
 PARAMS = ParamTable("autopilot", [*control.PARAMS, *commander_mod.PARAMS, *server_mod.PARAMS,
-                                  *PROCESS_PARAMS])
+                                  *signing_mod.PARAMS, *PROCESS_PARAMS])
 
 LOCAL_POSITION_NED_ID = 32
 HEARTBEAT_ID = 0
@@ -105,7 +107,7 @@ class Autopilot:
     """One aircraft's autopilot: the library pieces and the per-sample logic, no sockets."""
 
     def __init__(self, instance: int, params: ParamStore, origin: GeoOrigin,
-                 param_path: Path | None = None) -> None:
+                 param_path: Path | None = None, signing: Signing | None = None) -> None:
         self.instance = instance
         self.params = params
         self.origin = origin
@@ -115,7 +117,7 @@ class Autopilot:
         self.guidance = Guidance(params)
         self.commander = Commander(params, origin)
         self.server = MavlinkServer(instance, params, self.commander, origin,
-                                    param_path=param_path)
+                                    param_path=param_path, signing=signing)
         self.stats = ProcessStats()
         self.surfaces: Surfaces = self.inner.trim()
         self._last_tick_us: int | None = None
@@ -411,8 +413,20 @@ class AutopilotProcess:
             "est_att_max_deg": st.est.max_att_deg,
             "est_samples": st.est.samples,
             "mode": self.ap.commander.mode.name,
+            **_signing_report(self.ap.server.signing),
         }
 
     def write_report(self, path: str) -> None:
         with open(path, "w") as f:
             json.dump(self.report(), f, indent=1)
+
+
+def _signing_report(sg: Signing | None) -> dict[str, object]:
+    """The signing counters for the process report (empty without signing)."""
+    if sg is None:
+        return {}
+    st = sg.stats
+    return {"signing_on": sg.enabled, "signing_ok": st.signed_ok,
+            "signing_unsigned_allowed": st.unsigned_allowed,
+            "signing_rejected": dict(st.rejected),
+            "signing_rejected_by_type": dict(st.rejected_by_type)}

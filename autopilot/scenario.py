@@ -47,6 +47,29 @@ class StopSpec:
     after_goal_s: float = 30.0
 
 
+FAULT_KINDS = ("gps_loss", "imu_bias", "gust", "kill_companion", "kill_autopilot", "kill_router",
+               "link_cut", "mavlink_flood", "nan_setpoints")
+"""``[[faults]]`` kinds. The first three are injected by the world (sensor and wind models, in
+simulated time); the others by ``aeroswarm chaos`` (gcs/chaos.py) to real processes and sockets."""
+WORLD_FAULT_KINDS = ("gps_loss", "imu_bias", "gust")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One scheduled fault (docs/scenarios.md, ``[[faults]]``)."""
+
+    time_s: float
+    """Simulated time at which it starts."""
+    kind: str
+    aircraft: int = 0
+    duration_s: float = 0.0
+    """How long it lasts (0: for good; for kills, the time until the restart, 0 = none)."""
+    magnitude: float = 0.0
+    """Kind-specific size: imu_bias deg/s of gyro bias, gust m/s, flood frames per second."""
+    peer: int = -1
+    """link_cut: the other aircraft of the cut link."""
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -61,6 +84,7 @@ class Scenario:
     params: dict[str, dict[str, float]] = field(default_factory=dict)
     """Per-process parameter overrides: ``{"sim": {...}, "autopilot": {...}, ...}``."""
     source: str = ""
+    faults: tuple[FaultSpec, ...] = ()
 
     @property
     def n(self) -> int:
@@ -270,11 +294,33 @@ def loads(text: str, source: str = "<scenario>") -> Scenario:
             raise pt.fail(proc, f"unknown process (want one of {', '.join(PROCESSES)})")
         sub = pt.table(proc)
         params[proc] = {k.upper(): sub.num(k) for k in list(sub.data)}
+    faults = _faults(r, len(uavs))
     r.done()
     sc = Scenario(name, seed, origin, tuple(uavs), (goal[0], goal[1]), formation,
-                  tuple(obstacles), wind, stop, params, source)
+                  tuple(obstacles), wind, stop, params, source, faults)
     _check_params(sc)
     return sc
+
+
+def _faults(r: _Reader, n: int) -> tuple[FaultSpec, ...]:
+    out = []
+    for t in r.tables("faults"):
+        kind = t.string("kind", choices=FAULT_KINDS)
+        f = FaultSpec(time_s=t.num("time_s", lo=0.0, hi=86_400),
+                      kind=kind,
+                      aircraft=t.integer("aircraft", 0, 0, max(n - 1, 0)),
+                      duration_s=t.num("duration_s", 0.0, 0.0, 86_400),
+                      magnitude=t.num("magnitude", 0.0, -1e6, 1e6),
+                      peer=t.integer("peer", -1, -1, max(n - 1, 0)))
+        if kind == "link_cut" and (f.peer < 0 or f.peer == f.aircraft):
+            raise t.fail("peer", f"link_cut needs another aircraft than {f.aircraft}, "
+                                 f"got {f.peer}")
+        if kind in ("gps_loss", "gust", "link_cut", "mavlink_flood", "nan_setpoints") \
+                and f.duration_s <= 0:
+            raise t.fail("duration_s", f"{kind} needs a duration > 0, got {f.duration_s:g}")
+        t.done()
+        out.append(f)
+    return tuple(sorted(out, key=lambda f: f.time_s))
 
 
 def _pt(t: _Reader, key: str, j: int, q: Any) -> tuple[float, float]:

@@ -13,6 +13,7 @@ counted and dropped, never raised into the caller.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -20,12 +21,15 @@ from typing import Any
 
 import zenoh
 
+from autopilot.errors import ConfigError
 from autopilot.msg import wire
 from autopilot.msg.dmpc import DmpcStatus, NeighbourPlan
 
 log = logging.getLogger("aeroswarm.zenoh")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+"""Zenoh's own variable naming a config file (``zenoh.Config.DEFAULT_CONFIG_PATH_ENV``)."""
 
 
 def plan_key(swarm: str, uav_id: int | str) -> str:
@@ -46,8 +50,28 @@ def cmd_key(swarm: str, topic: str) -> str:
 
 def make_config(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
                 config_file: str | None = None) -> Any:
-    """A Zenoh config: multicast scouting off (the swarm's endpoints are explicit), as zenohd."""
-    cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    """A Zenoh config: multicast scouting off (the swarm's endpoints are explicit), as zenohd.
+
+    Parameters
+    ----------
+    config_file
+        A Zenoh JSON5 config file (access control, TLS, user/password: docs/zenoh.md,
+        "Security"). When None, the file named by Zenoh's own ``ZENOH_CONFIG`` environment
+        variable is used if that is set, so tools without a ``--zenoh-config`` option (recorder,
+        GCS) join a secured router too. ``mode``, ``connect``, ``listen`` and scouting given
+        here override the file's.
+
+    Raises
+    ------
+    ConfigError
+        The file cannot be read or is not a valid Zenoh config; the message names it.
+    """
+    if config_file is None:
+        config_file = os.environ.get(ZENOH_CONFIG_ENV) or None
+    try:
+        cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    except zenoh.ZError as exc:
+        raise ConfigError(f"Zenoh config {config_file!r}: {exc}") from exc
     cfg.insert_json5("mode", f'"{mode}"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     if connect:
@@ -75,10 +99,13 @@ class SwarmBus:
 
     def __init__(self, swarm: str, uav_id: int, *, mode: str = "client",
                  connect: Sequence[str] = (DEFAULT_ROUTER,), listen: Sequence[str] = (),
-                 config_file: str | None = None) -> None:
+                 config_file: str | None = None,
+                 on_plan: Callable[[NeighbourPlan], None] | None = None) -> None:
         self.swarm = swarm
         self.uav_id = uav_id
         self.stats = BusStats()
+        self._on_plan_hook = on_plan
+        """Called on Zenoh's thread with every decoded neighbour plan (latency benchmark)."""
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._plans: dict[int, NeighbourPlan] = {}
@@ -119,6 +146,8 @@ class SwarmBus:
                 hist.sort(key=lambda p: p.time_s)
                 del hist[:-4]
             self._cond.notify_all()
+        if self._on_plan_hook is not None and plan.uav_id != self.uav_id:
+            self._on_plan_hook(plan)
 
     def _on_cmd(self, sample: Any) -> None:
         topic = str(sample.key_expr).rsplit("/cmd/", 1)[-1]
@@ -236,6 +265,11 @@ class KeySubscriber:
 
         self._subs = [self.session.declare_subscriber(k, cb) for k in key_exprs]
 
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish on this subscriber's session (one session per simulated aircraft in the
+        latency benchmark, as a companion has)."""
+        self.session.put(key, payload)
+
     def close(self) -> None:
         for s in self._subs:
             try:
@@ -256,4 +290,88 @@ class KeyPublisher:
         self.session.put(key, payload)
 
     def close(self) -> None:
+        self.session.close()
+
+
+
+def host_key(swarm: str, host: str) -> str:
+    """A launcher's liveliness token while its host's worlds fly (a swarm across hosts)."""
+    return f"aeroswarm/{swarm}/host/{host}"
+
+
+def run_key(swarm: str, topic: str) -> str:
+    """Run control between the launchers of a swarm across hosts (the goal's stop step)."""
+    return f"aeroswarm/{swarm}/run/{topic}"
+
+
+class LaunchBus:
+    """A launcher's Zenoh session, for a swarm spread over several hosts (docs/deploy.md).
+
+    It sees which companions (``alive_key``) and which hosts (``host_key``) are present, holds
+    this host's token, and passes run control (``run_key``) between the hosts' launchers, who
+    reach each other only through the routers, as the companions do.
+    """
+
+    def __init__(self, swarm: str, host: str, *, connect: Sequence[str] = (DEFAULT_ROUTER,),
+                 config_file: str | None = None) -> None:
+        self.swarm = swarm
+        self.host = host
+        self._cond = threading.Condition()
+        self._present: dict[str, set[str]] = {"alive": set(), "host": set()}
+        self.session = zenoh.open(make_config("client", connect, (), config_file))
+        self._token: Any = None
+        self._subs: list[Any] = [
+            self.session.liveliness().declare_subscriber(
+                alive_key(swarm, "*"), lambda s: self._on_token("alive", s), history=True),
+            self.session.liveliness().declare_subscriber(
+                host_key(swarm, "*"), lambda s: self._on_token("host", s), history=True),
+        ]
+
+    def _on_token(self, kind: str, sample: Any) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._present[kind].add(name)
+            else:
+                self._present[kind].discard(name)
+            self._cond.notify_all()
+
+    def companions(self) -> set[int]:
+        """Aircraft whose companion is alive, on any host."""
+        with self._cond:
+            return {int(u) for u in self._present["alive"] if u.isdigit()}
+
+    def hosts(self) -> set[str]:
+        """Hosts whose worlds are flying (or about to)."""
+        with self._cond:
+            return set(self._present["host"])
+
+    def wait(self, done: Callable[[LaunchBus], bool], timeout_s: float) -> bool:
+        """Block until ``done(self)`` holds or ``timeout_s`` (wall time) passes."""
+        with self._cond:
+            return self._cond.wait_for(lambda: done(self), timeout=timeout_s)
+
+    def flying(self, on: bool) -> None:
+        """Hold (True) or drop (False) this host's token."""
+        if on and self._token is None:
+            self._token = self.session.liveliness().declare_token(host_key(self.swarm, self.host))
+        elif not on and self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    def put(self, topic: str, payload: bytes) -> None:
+        self.session.put(run_key(self.swarm, topic), payload)
+
+    def subscribe(self, topic: str, on_payload: Callable[[bytes], None]) -> None:
+        """``on_payload`` runs on Zenoh's threads for every sample on ``run_key(topic)``."""
+        self._subs.append(self.session.declare_subscriber(
+            run_key(self.swarm, topic), lambda s: on_payload(bytes(s.payload.to_bytes()))))
+
+    def close(self) -> None:
+        for obj in [*self._subs, self._token]:
+            try:
+                if obj is not None:
+                    obj.undeclare()
+            except Exception:  # noqa: BLE001 - closing best-effort; the session close follows
+                pass
         self.session.close()

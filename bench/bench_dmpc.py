@@ -11,24 +11,42 @@ import numpy as np
 
 from autopilot.dmpc.mpc import DMPCConfig, TubeMPC
 from autopilot.dmpc.planner import DmpcPlanner
-from autopilot.dmpc.qp import make_solver
-from autopilot.dmpc.reference import paper_formation
+from autopilot.dmpc.qp import SOLVER_NAMES, make_solver
+from autopilot.dmpc.reference import PLANAR, paper_formation
+from autopilot.dmpc.reference import SOLVERS as WP_SOLVERS
 from autopilot.dmpc.state_reference import StateReference
-from autopilot.msg.dmpc import Formation, FormationSlot, Obstacle
+from autopilot.msg.dmpc import Formation, FormationSlot, NeighbourPlan, Obstacle
 
-SOLVERS = {0: "daqp", 1: "proxsuite", 2: "qpsolvers:daqp", 3: "qpsolvers:proxqp"}
+TUBE_SOLVERS = ("daqp", "proxsuite", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:osqp",
+                "qpsolvers:clarabel", "qpsolvers:piqp")
+"""Back ends of the tube QP (layer 3): the two direct interfaces of autopilot/dmpc/qp.py, then
+qpsolvers. The first four are DMPC_SOLVER values; the rest are set on the planner's TubeMPC."""
 
 
 def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q))
 
 
-def swarm_steps(n_uav: int, horizon: int, solver: int, steps: int) -> dict[str, float]:
-    """Fly n_uav planners on the nominal model past the paper's obstacles; time every step."""
-    params = {"DMPC_N": horizon, "DMPC_SOLVER": solver, "DMPC_WP_SOLVER": min(solver, 1)}
+def swarm_steps(n_uav: int, horizon: int, solver: str, steps: int,
+                wp_solver: str = PLANAR, spacing_m: float = 250.0) -> dict[str, object]:
+    """Fly n_uav planners on the nominal model past the paper's obstacles; time every step.
+
+    The time of a step is the process's CPU time (``time.process_time_ns``) across
+    ``DmpcPlanner.step``: the machine is shared, and CPU time is what other jobs disturb least.
+    ``solver`` is the tube QP's back end, ``wp_solver`` the waypoint QP's (layer 1). Up to 5
+    aircraft fly the paper's V behind aircraft 0; a larger swarm starts on a grid ``spacing_m``
+    apart, each aircraft to its own goal 8 km ahead (no formation), so that the number of
+    neighbours inside the cut-off, not the swarm's size, sets the cost."""
+    params = {"DMPC_N": horizon, "DMPC_WP_SOLVER": WP_SOLVERS.index(wp_solver)}
+    tube_ids = {n: k for k, n in SOLVER_NAMES.items()}
+    if solver in tube_ids:
+        params["DMPC_SOLVER"] = tube_ids[solver]
     cols = max(1, int(math.sqrt(n_uav)))
-    starts = [np.array([-250.0 * (k // cols), 30.0, 250.0 * (k % cols) - 125 * cols, 0.0])
+    starts = [np.array([-spacing_m * (k // cols), 30.0,
+                        spacing_m * (k % cols) - 0.5 * spacing_m * cols, 0.0])
               for k in range(n_uav)]
+    goals = [(8000.0, 0.0) if k == 0 else (8000.0 + s[0], s[2]) if n_uav > 5 else None
+             for k, s in enumerate(starts)]
     slots = tuple(FormationSlot(k, 100.0 * ((k + 1) // 2), 135.0 if k % 2 else -135.0)
                   for k in range(1, n_uav))
     formation = Formation(0, slots) if n_uav <= 5 else Formation(0, ())
@@ -36,25 +54,31 @@ def swarm_steps(n_uav: int, horizon: int, solver: int, steps: int) -> dict[str, 
         formation = paper_formation()
     obstacles = [Obstacle(0, (2600.0, 250.0), 500.0), Obstacle(1, (5200.0, -350.0), 500.0)]
     planners = [DmpcPlanner(k, params, s, clock=time.perf_counter) for k, s in enumerate(starts)]
+    if solver not in tube_ids:
+        for p in planners:
+            p.mpc.solver = make_solver(solver)
     A, B = planners[0].mpc.model.A, planners[0].mpc.model.B
     xs = [s.copy() for s in starts]
-    plans = {}
+    plans: dict[int, NeighbourPlan] = {}
     times: list[float] = []
+    near = 0
     for t in range(steps):
         new = {}
         for k, p in enumerate(planners):
             nbrs = [pl for j, pl in plans.items() if j != k]
-            t0 = time.perf_counter()
-            out = p.step(float(t), xs[k], goal_ne_m=(8000.0, 0.0) if k == 0 else None,
+            t0 = time.process_time_ns()
+            out = p.step(float(t), xs[k], goal_ne_m=goals[k],
                          neighbours=nbrs, obstacles=obstacles, formation=formation)
-            times.append(time.perf_counter() - t0)
+            times.append((time.process_time_ns() - t0) * 1e-9)
             new[k] = out.plan
+            near += out.waypoint.n_near
             xs[k] = A @ xs[k] + B @ np.asarray(out.accel_ne_m_s2)
         plans = new
     fb = sum(p.fallbacks for p in planners)
-    return {"uavs": n_uav, "N": horizon, "solver": SOLVERS[solver], "steps": steps * n_uav,
-            "median_us": statistics.median(times) * 1e6, "p99_us": _pct(times, 99) * 1e6,
-            "max_us": max(times) * 1e6, "fallbacks": fb}
+    return {"uavs": n_uav, "N": horizon, "solver": solver, "wp_solver": wp_solver,
+            "steps": steps * n_uav, "median_us": statistics.median(times) * 1e6,
+            "p99_us": _pct(times, 99) * 1e6, "max_us": max(times) * 1e6, "fallbacks": fb,
+            "near_mean": near / max(1, len(times)), "spacing_m": spacing_m}
 
 
 def solution_error(horizon: int = 20, trials: int = 30) -> list[dict[str, float]]:
@@ -74,8 +98,7 @@ def solution_error(horizon: int = 20, trials: int = 30) -> list[dict[str, float]
     if hasattr(ref, "eps_abs"):
         ref.eps_abs = 1e-10  # type: ignore[attr-defined]
     out = []
-    for name in ("daqp", "proxsuite", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:osqp",
-                 "qpsolvers:clarabel", "qpsolvers:piqp"):
+    for name in TUBE_SOLVERS:
         try:
             s = make_solver(name)
         except Exception as exc:  # noqa: BLE001 - a back end not installed is reported
@@ -97,9 +120,13 @@ def solution_error(horizon: int = 20, trials: int = 30) -> list[dict[str, float]
 
 def run(quick: bool = False) -> dict[str, object]:
     steps = 40 if quick else 150
-    by_solver = [swarm_steps(5, 20, s, steps) for s in (0, 1, 2, 3)]
-    by_n = [swarm_steps(5, n, 0, steps) for n in (10, 20, 30)]
-    by_size = [swarm_steps(n, 20, 0, max(10, steps // (n // 5))) for n in (5, 20, 100)]
+    by_solver = [swarm_steps(5, 20, s, steps) for s in TUBE_SOLVERS]
+    # The waypoint QP through DAQP, as before the exact planar solver became the default.
+    by_solver.append(swarm_steps(5, 20, "daqp", steps, wp_solver="daqp"))
+    by_n = [swarm_steps(5, n, "daqp", steps) for n in (10, 20, 30)]
+    by_size = [swarm_steps(n, 20, "daqp", max(10, steps // (n // 5))) for n in (5, 20, 100)]
+    # The same 100 aircraft four times as far apart: fewer inside the cut-off, cheaper steps.
+    by_size.append(swarm_steps(100, 20, "daqp", max(10, steps // 20), spacing_m=1000.0))
     return {"by_solver": by_solver, "by_horizon": by_n, "by_swarm": by_size,
             "solution_error": solution_error()}
 
@@ -109,20 +136,32 @@ def markdown(res: dict, prev: dict | None) -> str:
 
     def prev_of(section: str, key: tuple) -> dict | None:
         for r in (prev or {}).get(section, []):
-            if tuple(r.get(k) for k in ("uavs", "N", "solver")) == key:
+            if tuple(r.get(k, 250.0) for k in ("uavs", "N", "solver", "spacing_m")) == key:
                 return r
         return None
 
     lines = ["## DMPC: time per aircraft outer step (issue 4)", "",
-             "Both QPs (layer 1 waypoint, layer 3 tube MPC) and everything around them, per "
-             "aircraft and step, the swarm flying the paper's obstacles on the nominal model. "
-             "Target: median <= 300 us and p99 <= 2 ms for N = 20, 5 aircraft, default solver.",
-             "", "| section | aircraft | N | solver | median us | p99 us | fallbacks |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "Both QPs (layer 1 waypoint, layer 3 tube MPC) and everything around them "
+             "(`DmpcPlanner.step`), per aircraft and step, the swarm flying the paper's obstacles "
+             "on the nominal model; CPU time of the process (`time.process_time_ns`), one core. "
+             "Target: median <= 300 us and p99 <= 2 ms for N = 20, 5 aircraft, default solvers "
+             "(tube: daqp, waypoint: exact2d). `near` is the mean number of aircraft inside the "
+             "neighbour cut-off `DMPC_CUTOFF_M` per step: the cost grows with it, not with the "
+             "swarm's size. Runs before the waypoint solver column existed used daqp for it "
+             "with the tube's daqp and proxsuite otherwise, timed wall-clock (perf_counter), "
+             "and gave the aircraft of the 20 and 100 swarms other than 0 no goal (fallbacks "
+             "every step).",
+             "", "| section | aircraft | spacing m | N | tube solver | waypoint solver | near | "
+             "median us | p99 us | fallbacks |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for section in ("by_solver", "by_horizon", "by_swarm"):
         for r in res[section]:
-            p = prev_of(section, (r["uavs"], r["N"], r["solver"]))
-            lines.append(f"| {section} | {r['uavs']} | {r['N']} | {r['solver']} | "
+            p = prev_of(section, (r["uavs"], r["N"], r["solver"], r.get("spacing_m", 250.0)))
+            near = f"{r['near_mean']:.1f}" if "near_mean" in r else "-"
+            lines.append(f"| {section} | {r['uavs']} | {r.get('spacing_m', 250.0):.0f} | "
+                         f"{r['N']} | {r['solver']} | "
+                         f"{r.get('wp_solver', '-')} | "
+                         f"{near} | "
                          f"{pair(p and p['median_us'], r['median_us'], '{:.0f}')} | "
                          f"{pair(p and p['p99_us'], r['p99_us'], '{:.0f}')} | {r['fallbacks']} |")
     lines += ["", "Tube QP alone (N = 20, 30 problems), error against proxsuite at 1e-10:", "",

@@ -1,14 +1,25 @@
 """Full stack: real-time factor of `aeroswarm run` (world, N autopilots, N companions, router,
-recorder, all separate processes) for growing swarms, and where the CPU goes."""
+recorder, all separate processes) for growing swarms, where the CPU goes, and memory.
+
+1 to 20 aircraft fly the line-abreast scenario below; 50 and 100 fly generated scenarios
+(`aeroswarm gen-scenario`, one V per 20 aircraft, one obstacle per 10) with the world split over
+``worlds_for(n)`` processes. A second, shorter run per profiled size runs every process under
+cProfile (AEROSWARM_PROFILE) for "where the time goes".
+
+    .venv/bin/python bench/bench_stack.py [--quick] [--sizes 50,100] [--duration 20]
+        [--worlds K] [--offset 2000]
+"""
 
 from __future__ import annotations
 
 import json
 import math
+import pstats
 import tempfile
 import time
 from pathlib import Path
 
+from autopilot.scenario_gen import GenSpec, generate, to_toml
 from gcs.launcher import Launcher, Ports
 
 ROOT = Path(__file__).parents[1]
@@ -44,61 +55,169 @@ on_goal = false
 """
 
 
-def stack(n: int, duration_s: float, offset: int) -> dict[str, float]:
+GENERATED_FROM = 50
+"""Swarms this big fly a generated scenario (several V groups, many obstacles)."""
+
+KINDS = {"world": "world", "autopilots": "autopilot", "companions": "companion",
+         "recorder": "recorder", "router": "router"}
+"""Row name -> process-name prefix."""
+
+
+def big_scenario(n: int) -> str:
+    """A generated swarm: one V per 20 aircraft abreast, one obstacle per 10 (the run's length
+    is the launcher's ``duration_s``)."""
+    text = to_toml(generate(GenSpec(n, max(1, n // 20), n // 10, seed=1, name=f"bench{n}")))
+    text = text.replace("on_goal = true", "on_goal = false")
+    # 200 processes on two cores: a step can take seconds of wall time when every companion
+    # plans at once, so the wall-clock timeouts are raised (simulated time is unaffected).
+    return text + ("\n[params.sim]\nSIM_REPLY_TMO_S = 120.0\nSIM_CONN_TMO_S = 300.0\n"
+                   "[params.autopilot]\nAP_CMP_WAIT_S = 120.0\n"
+                   "[params.companion]\nDMPC_NBR_WAIT_S = 60.0\n")
+
+
+def worlds_for(n: int) -> int:
+    """World processes for n airframes: one up to 20, then one per 50 (a core each)."""
+    return 1 if n < GENERATED_FROM else max(2, n // 50)
+
+
+def stack(n: int, duration_s: float, offset: int, worlds: int | None = None,
+          profile: bool = False) -> dict[str, object]:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / f"bench{n}.toml"
-        path.write_text(scenario(n, duration_s))
+        path.write_text(big_scenario(n) if n >= GENERATED_FROM
+                        else scenario(n, duration_s))
+        k = worlds_for(n) if worlds is None else worlds
+        prof_dir = Path(d) / "prof" if profile else None
         t0 = time.monotonic()
-        res = Launcher(str(path), Path(d) / "out", ports=Ports(offset=offset, gcs=27550 + offset),
-                       progress=False).run()
+        la = Launcher(str(path), Path(d) / "out", ports=Ports(offset=offset, gcs=27550 + offset),
+                      progress=False, duration_s=duration_s, worlds=k, profile_dir=prof_dir)
+        res = la.run()
         wall = time.monotonic() - t0
+        if prof_dir is not None:
+            return {"uavs": n, "worlds": k, "sim_s": duration_s, "profile": _profiles(prof_dir)}
         w = res.world_report
-        cpu = res.cpu_s
+        cpu = {k: v - res.cpu_start_s.get(k, 0.0) for k, v in res.cpu_s.items()}
 
         def kind(prefix: str) -> float:
             return sum(v for k, v in cpu.items() if k.startswith(prefix))
 
-        return {"cpu_s": {"world": kind("world"), "autopilots": kind("autopilot"),
-                          "companions": kind("companion"), "recorder": kind("recorder"),
-                          "router": kind("router")},
-                "uavs": n, "sim_s": float(w.get("sim_time_s", 0.0)),
+        def mem(prefix: str, what: str) -> list[float]:
+            return [m[what] for k, m in res.mem_mb.items() if k.startswith(prefix) and what in m]
+
+        sim_s = float(w.get("sim_time_s", 0.0))
+        tau_s = 1.0  # DMPC_TAU: one companion step per aircraft per simulated second
+        comp_steps = n * sim_s / tau_s
+        # The second half of the flight, free of warm-up (first solves), when sampled.
+        per_step_2nd = math.nan
+        if la.cpu_mid is not None and sim_s > la.cpu_mid[0]:
+            t_mid, mid = la.cpu_mid
+            c2 = sum(v - mid.get(k, v) for k, v in res.cpu_s.items() if k.startswith("companion"))
+            per_step_2nd = 1000 * c2 / (n * (sim_s - t_mid) / tau_s)
+        return {"cpu_s": {name: kind(prefix) for name, prefix in KINDS.items()},
+                "cpu_flight_only": True,
+                "rss_mb": {name: _mean(mem(prefix, "rss")) for name, prefix in KINDS.items()},
+                "pss_total_mb": sum(sum(mem(prefix, "pss")) for prefix in KINDS.values()),
+                "uavs": n, "worlds": k, "sim_s": sim_s,
                 "world_wall_s": float(w.get("wall_time_s", math.nan)),
-                "rtf": float(w.get("real_time_factor", math.nan)), "total_wall_s": wall,
+                "rtf": _num(w.get("real_time_factor")), "total_wall_s": wall,
                 "dmpc_step_p50_ms": _num((res.summary.get("dmpc_step_ms") or {}).get("p50")),
+                "companion_cpu_ms_per_step_all": (1000 * kind("companion") / comp_steps
+                                                  if comp_steps else math.nan),
+                "companion_cpu_ms_per_step": per_step_2nd,
                 "min_separation_m": _num(res.summary.get("min_separation_m"))}
+
+
+def _mean(v: list[float]) -> float:
+    return sum(v) / len(v) if v else math.nan
+
+
+WAITS = ("poll' of 'select", "select' of 'select", "time.sleep", "acquire' of '_thread",
+         "recv_into", "recvfrom", "accept' of")
+"""Builtins in which a process waits for others (blocking calls), not works."""
+STARTUP = ("builtins.compile", "builtins.exec", "_imp.create_dynamic", "<frozen importlib")
+"""Entries that belong to start-up (imports), shown as one figure."""
+
+
+def _profiles(prof_dir: Path, top: int = 6) -> dict[str, dict[str, object]]:
+    """Per process kind, over all its processes (main threads; Zenoh's callbacks run on its own
+    threads and are not seen): seconds per process spent waiting, in start-up (imports) and
+    working, and the working functions with the most own time."""
+    out: dict[str, dict[str, object]] = {}
+    for name, prefix in KINDS.items():
+        files = sorted(str(p) for p in prof_dir.glob(f"{prefix}*.prof"))
+        if not files:
+            continue
+        st = pstats.Stats(*files)
+        n = len(files)
+        rows = [(_fn(key), v[2], v[3]) for key, v in st.stats.items()]  # type: ignore[attr-defined]
+        wait = sum(tt for fn, tt, _ in rows if any(w in fn for w in WAITS))
+        imports = max((ct for fn, _, ct in rows if fn.endswith("_find_and_load")), default=0.0)
+        busy = [(fn, tt) for fn, tt, _ in rows
+                if not any(w in fn for w in WAITS + STARTUP)]
+        work = sum(tt for _, tt in busy)
+        busy.sort(key=lambda r: -r[1])
+        out[name] = {"wait_s": round(wait / n, 3), "startup_s": round(imports / n, 3),
+                     "work_s": round(work / n, 3),
+                     "top": [[fn, round(tt / n, 3), round(100 * tt / work, 1) if work else 0.0]
+                             for fn, tt in busy[:top]]}
+    return out
+
+
+def _fn(key: tuple[str, int, str]) -> str:
+    file, line, func = key
+    if file == "~":
+        return func  # a builtin, e.g. <method 'poll' of 'select.epoll' objects>
+    parts = Path(file).parts
+    short = "/".join(parts[parts.index("site-packages") + 1:] if "site-packages" in parts
+                     else parts[-2:])
+    return f"{short}:{line} {func}"
 
 
 def _num(v: object) -> float:
     return float(v) if isinstance(v, int | float) else math.nan
 
 
-def run(quick: bool = False) -> dict[str, object]:
-    sizes = [1, 5, 10] if quick else [1, 5, 10, 20]
-    dur = 30.0 if quick else 60.0
-    return {"stack": [stack(n, dur, 2000 + 50 * k) for k, n in enumerate(sizes)]}
+def run(quick: bool = False, sizes: list[int] | None = None, duration_s: float | None = None,
+        worlds: int | None = None, offset: int = 2000,
+        profile_sizes: tuple[int, ...] = (5, 100)) -> dict[str, object]:
+    sizes = sizes or ([1, 5, 10] if quick else [1, 5, 10, 20, 50, 100])
+    dur = duration_s or (30.0 if quick else 60.0)
+    rows = [stack(n, dur, offset + 200 * k, worlds) for k, n in enumerate(sizes)]
+    # Profiling slows every process (cProfile), so it is a separate, shorter run.
+    prof = [stack(n, min(dur, 20.0), offset + 200 * (len(sizes) + k), worlds, profile=True)
+            for k, n in enumerate(s for s in sizes if s in profile_sizes)]
+    return {"stack": rows, "profiles": prof}
 
 
 def markdown(res: dict, prev: dict | None) -> str:
     from report import pair
 
     p_by = {r["uavs"]: r for r in (prev or {}).get("stack", [])}
-    lines = ["## Full stack: real-time factor (issue 5)", "",
+    rows = res["stack"]
+    lines = ["## Full stack: real-time factor (issue 5, issue 7)", "",
              "`aeroswarm run` with every part a separate process on this 2-core machine, in "
-             "lockstep (companions included). Target: the paper scenario (5 aircraft) at 20x real "
-             "time or better.", "",
-             "| aircraft | simulated s | world wall s | real-time factor | DMPC step p50 ms |",
-             "| --- | --- | --- | --- | --- |"]
-    for r in res["stack"]:
+             "lockstep (companions included). 1-20 aircraft fly a line-abreast formation; 50 and "
+             "100 a generated scenario (`aeroswarm gen-scenario`, one V per 20 aircraft, one "
+             "obstacle per 10) with the world split over the given number of processes "
+             "(`aeroswarm run --worlds K`). Targets: the paper scenario (5 aircraft) at 20x real "
+             "time or better; 50 aircraft at 1x or better.", "",
+             "| aircraft | worlds | simulated s | world wall s | real-time factor | "
+             "DMPC step p50 ms |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
         p = p_by.get(r["uavs"])
-        lines.append(f"| {r['uavs']} | {r['sim_s']:.0f} | {r['world_wall_s']:.1f} | "
-                     f"{pair(p and p['rtf'], r['rtf'])} | {r['dmpc_step_p50_ms']:.2f} |")
-    lines += ["", "Where the time goes: CPU seconds per process kind over the run (user + "
-              "system, from /proc), per simulated second, and per aircraft. The machine has "
-              "two cores, so a real-time factor above 2 / (CPU s per simulated s) is impossible "
-              "whatever the scheduling.", "",
+        lines.append(f"| {r['uavs']} | {r.get('worlds', 1)} | {r['sim_s']:.0f} | "
+                     f"{r['world_wall_s']:.1f} | {pair(p and p['rtf'], r['rtf'])} | "
+                     f"{r['dmpc_step_p50_ms']:.2f} |")
+    flight = all(r.get("cpu_flight_only") for r in rows)
+    lines += ["", "Where the time goes: CPU seconds per process kind over the "
+              + ("flight (user + system, from /proc, start-up imports excluded)" if flight else
+                 "run (user + system, from /proc, start-up imports included)")
+              + ", per simulated second, and per aircraft. The machine has two cores, so a "
+              "real-time factor above 2 / (CPU s per simulated s) is impossible whatever the "
+              "scheduling.", "",
               "| aircraft | world | autopilots | companions | recorder | total CPU s per sim s |"
               " CPU ms per aircraft per sim s |", "| --- | --- | --- | --- | --- | --- | --- |"]
-    for r in res["stack"]:
+    for r in rows:
         c = r.get("cpu_s")
         if not c or not r["sim_s"]:
             continue
@@ -106,10 +225,66 @@ def markdown(res: dict, prev: dict | None) -> str:
         lines.append(f"| {r['uavs']} | {c['world']:.1f} | {c['autopilots']:.1f} | "
                      f"{c['companions']:.1f} | {c['recorder']:.1f} | {tot / r['sim_s']:.2f} | "
                      f"{1000 * tot / r['sim_s'] / r['uavs']:.0f} |")
+    base = next((r for r in rows if r["uavs"] == 5), None)
+    if not any("companion_cpu_ms_per_step" in r for r in rows):
+        return "\n".join(lines)  # results from before issue 7: no more tables
+    lines += ["", "Companions' cost per outer step (issue 7: at 100 aircraft within 2x of 5): "
+              "companion CPU over the second half of the flight (after warm-up; the whole "
+              "flight beside it) divided by the steps taken (one per aircraft per DMPC_TAU), "
+              "which includes taking in every neighbour's plan over Zenoh; the DMPC "
+              "itself only considers neighbours within DMPC_CUTOFF_M. The DMPC step p50 above "
+              "is wall time and grows with the load on the two cores.", "",
+              "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
+              "whole flight |", "| --- | --- | --- | --- |"]
+    for r in rows:
+        v = r.get("companion_cpu_ms_per_step")
+        if v is None:
+            continue
+        ratio = (f"{v / base['companion_cpu_ms_per_step']:.2f}x"
+                 if base and base.get("companion_cpu_ms_per_step") else "")
+        lines.append(f"| {r['uavs']} | {v:.1f} | {ratio} | "
+                     f"{r.get('companion_cpu_ms_per_step_all', math.nan):.1f} |")
+    lines += ["", "Memory: peak resident set per process (VmHWM; shared library pages count in "
+              "every process) and the swarm's total proportional set size (PSS: shared pages "
+              "split between their users, so the sum is what the machine really gives; 24 GiB "
+              "here).", "",
+              "| aircraft | world MB | autopilot MB | companion MB | recorder MB | "
+              "total PSS MB | PSS MB per aircraft |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        m = r.get("rss_mb")
+        if not m:
+            continue
+        lines.append(f"| {r['uavs']} | {m['world']:.0f} | {m['autopilots']:.0f} | "
+                     f"{m['companions']:.0f} | {m['recorder']:.0f} | {r['pss_total_mb']:.0f} | "
+                     f"{r['pss_total_mb'] / r['uavs']:.0f} |")
+    for pr in res.get("profiles", []):
+        lines += ["", f"Profile, {pr['uavs']} aircraft ({pr['sim_s']:.0f} simulated s under "
+                  "cProfile, `AEROSWARM_PROFILE`; main threads only): per process kind, the "
+                  "seconds per process spent waiting (blocking calls), in start-up (imports) "
+                  "and working, then the working functions with the most own time and their "
+                  "share of the working time.", "",
+                  "| process | function | own s per process | share of work |",
+                  "| --- | --- | --- | --- |"]
+        for kind, k in pr["profile"].items():
+            lines.append(f"| {kind} | _waiting {k['wait_s']:.2f} s, start-up "
+                         f"{k['startup_s']:.2f} s, working {k['work_s']:.2f} s_ | | |")
+            for fn, sec, pct in k["top"]:
+                if sec < 0.005:
+                    continue
+                lines.append(f"| {kind} | `{fn}` | {sec:.2f} | {pct:.0f} % |")
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    import sys
+    import argparse
 
-    print(json.dumps(run("--quick" in sys.argv), indent=1))
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sizes", type=lambda t: [int(x) for x in t.split(",")], default=None)
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--worlds", type=int, default=None)
+    ap.add_argument("--offset", type=int, default=2000)
+    ap.add_argument("--profile", type=lambda t: tuple(int(x) for x in t.split(",") if x),
+                    default=(5, 100), help="sizes to profile (comma list; empty for none)")
+    a = ap.parse_args()
+    print(json.dumps(run(a.quick, a.sizes, a.duration, a.worlds, a.offset, a.profile), indent=1))

@@ -26,7 +26,7 @@ def _load(p: Path) -> dict[str, Any] | None:
 
 def render(results: Path) -> str:
     out = [HEADER]
-    for name in ("world", "dmpc", "stack"):
+    for name in ("world", "dmpc", "stack", "links", "wire"):
         cur = _load(results / f"{name}.json")
         if cur is None:
             continue

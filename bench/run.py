@@ -19,7 +19,7 @@ from pathlib import Path
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
-SUITES = ["world", "dmpc", "stack"]
+SUITES = ["world", "dmpc", "stack", "links", "wire"]
 
 
 def machine() -> dict[str, str]:

@@ -206,7 +206,12 @@ def finite_or_none(obj: Any) -> Any:
 
 def dumps(obj: Any) -> bytes:
     """Compact JSON bytes of a message (non-finite numbers become null)."""
-    return json.dumps(finite_or_none(obj), separators=(",", ":"), allow_nan=False).encode()
+    # Almost every message is finite: encode it as it is (C speed) and walk it for NaN only
+    # when the encoder wrote one (or a string happens to contain the word).
+    s = json.dumps(obj, separators=(",", ":"))
+    if "NaN" in s or "Infinity" in s:
+        s = json.dumps(finite_or_none(obj), separators=(",", ":"), allow_nan=False)
+    return s.encode()
 
 
 def location_fix(t_ns: int, frame_id: str, lat_deg: float, lon_deg: float, alt_m: float,

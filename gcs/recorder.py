@@ -122,6 +122,11 @@ def read_tlog(path: str | Path) -> list[tuple[int, bytes]]:
 
 
 # -- recording --------------------------------------------------------------------------------
+DECODED = frozenset({"HIL_STATE_QUATERNION", "GLOBAL_POSITION_INT", "ATTITUDE_QUATERNION",
+                     "LOCAL_POSITION_NED", "HEARTBEAT", "STATUSTEXT"})
+"""The MAVLink messages whose fields become decoded channels (every frame is recorded raw)."""
+
+
 @dataclass
 class RecorderStats:
     """Everything received and written; nothing received is dropped without a count here."""
@@ -190,7 +195,7 @@ class Recorder:
         self.counts = RecorderStats()
         self._stop = threading.Event()
         self._zq: queue.SimpleQueue[tuple[int, str, bytes]] = queue.SimpleQueue()
-        self._decoder = FrameDecoder()
+        self._decoder = FrameDecoder(fields_of=DECODED)
         self._last_t_ns: dict[tuple[int, int], int] = {}
         self._att: dict[int, tuple[float, float, float, float]] = {}
         self._sim_ns = 0
@@ -368,6 +373,7 @@ class Recorder:
                 log.debug("frame %s from %d/%d not decoded: %s", f.name, f.sysid, f.compid, exc)
 
     def _decode(self, f: Frame, t_ns: int) -> None:
+        # Reads the fields of DECODED only (the decoder fills no others).
         i = f.sysid - 1
         p = f"/uav{i}"
         d = f.fields
@@ -478,7 +484,7 @@ class Recorder:
             cls: type = DmpcStatus if kind == "dmpc" else NeighbourPlan
             try:
                 msg: Any = wire.decode(cls, payload)
-                body: Any = dataclasses.asdict(msg)
+                body: Any = wire.as_dict(msg)  # asdict compiled: 0.6 us, not 16-78
                 t_ns = round(msg.time_s * 1e9)
             except wire.WireError:
                 try:

@@ -523,6 +523,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=1.0,
                    help="seconds to wait for each answer before resending (default 1)")
     p.add_argument("--retries", type=int, default=3, help="resends per request (default 3)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="sign with this MAVLink 2 key file (mode 0600) and accept only frames "
+                        "that verify (docs/mavlink.md, message signing)")
     p.add_argument("--heartbeat", choices=("auto", "on", "off"), default="auto",
                    help="send a GCS heartbeat at 1 Hz (auto: interactive only; a heartbeat "
                         "arms the aircraft's GCS-loss failsafe)")
@@ -536,9 +539,16 @@ def _run(args: argparse.Namespace) -> int:
 
         formation = load(args.scenario).formation
     hb = args.heartbeat == "on" or (args.heartbeat == "auto" and args.cmd is None)
+    signing = None
+    if args.signing_key:
+        from pathlib import Path
+
+        from autopilot.mavlink.signing import Signing
+
+        signing = Signing.from_file(Path(args.signing_key))
     try:
         link = GcsLink(args.listen, timeout_s=args.timeout, retries=args.retries,
-                       heartbeat_hz=1.0 if hb else 0.0)
+                       heartbeat_hz=1.0 if hb else 0.0, signing=signing)
     except OSError as exc:
         raise ConfigError(str(exc)) from None
     link.start()

@@ -328,6 +328,15 @@ class Airframe:
             thr,
         )
 
+    def set_gust(self, gust_ned_m_s: tuple[float, float, float]) -> None:
+        """Add a uniform gust to the steady wind (fault injection); (0, 0, 0) ends it.
+
+        It changes the air mass at once (a sharp-edged gust), not the aircraft's ground motion.
+        """
+        for axis, steady, gust in zip(("north", "east", "down"), self.wind.steady_ned_m_s,
+                                      gust_ned_m_s, strict=True):
+            self._fdm[f"atmosphere/wind-{axis}-fps"] = (steady + gust) / FT
+
     def step(self, n: int = 1) -> None:
         """Advance ``n`` steps of :attr:`dt_s`."""
         run = self._fdm.run

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import errno
 import socket
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from autopilot.mavlink.codec import LinkStats, MavlinkCodec
@@ -141,10 +142,11 @@ class HilLink:
 class TruthSender:
     """Ground truth to a recorder: HIL_STATE_QUATERNION over UDP, one sysid per aircraft."""
 
-    def __init__(self, addr: tuple[str, int], n: int) -> None:
+    def __init__(self, addr: tuple[str, int], ids: Sequence[int]) -> None:
         self.addr = addr
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.codecs = [MavlinkCodec(i + 1, WORLD_COMPID) for i in range(n)]
+        # Index k of send() is the world's k-th airframe, aircraft ids[k] (sysid ids[k] + 1).
+        self.codecs = [MavlinkCodec(i + 1, WORLD_COMPID) for i in ids]
         self.sent = 0
         self.errors = 0
 

@@ -8,8 +8,10 @@ slowest autopilot allows; ``speed`` paces it against the wall clock for a human 
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 import selectors
 import time
 from collections.abc import Callable, Sequence
@@ -18,9 +20,11 @@ from dataclasses import dataclass, field
 from autopilot.geo import GeoOrigin
 from autopilot.msg import ActuatorControls, GpsFix, ImuSample, TruthState
 from autopilot.params import Param, ParamStore, ParamTable
+from autopilot.scenario import FaultSpec
 from sim import sensors
 from sim.airframe import Airframe, InitialCondition, WindConfig
 from sim.errors import LinkTimeout, SimError
+from sim.faults import WorldFaults
 from sim.hil import HIL_BASE_PORT, HilEndpoint, HilLink, TruthSender
 from sim.sensors import SensorParams, SensorSuite
 
@@ -28,7 +32,11 @@ log = logging.getLogger("aeroswarm.sim")
 
 WORLD_PARAMS = (
     Param("SIM_RATE_HZ", 120, "Hz", 20, 1000,
-          "Physics and HIL lockstep rate: one HIL_SENSOR per airframe per step.", int),
+          "Physics rate: JSBSim steps every airframe at this rate.", int),
+    Param("SIM_HIL_HZ", 60, "Hz", 20, 1000,
+          "HIL lockstep rate: one HIL_SENSOR per airframe and one answer awaited per exchange; "
+          "physics runs SIM_RATE_HZ / SIM_HIL_HZ steps per exchange (must divide SIM_RATE_HZ).",
+          int),
     Param("SIM_TRUTH_HZ", 10, "Hz", 0, 120,
           "Rate of HIL_STATE_QUATERNION ground truth on the HIL link (for logs only; 0 = off).",
           int),
@@ -38,6 +46,10 @@ WORLD_PARAMS = (
           "Wall time to wait for an autopilot's answer to one step before reporting it silent."),
     Param("SIM_UNSTICK_S", 0.2, "s", 0.01, 10,
           "Wall time after which a partial frame holding a silent link's parser is given up."),
+    Param("SIM_LINK_LOSS", 0, "", 0, 1,
+          "An autopilot that closes its HIL link or stays silent for SIM_REPLY_TMO_S: 0 stops the "
+          "world, 1 names it, counts it and goes on without it (its airframe keeps its last "
+          "actuator commands).", int),
 )
 
 PARAMS = ParamTable("sim", [*WORLD_PARAMS, *sensors.PARAMS])
@@ -61,6 +73,15 @@ class WorldConfig:
     after that aircraft's true position first comes within the radius (deterministic)."""
     truth_udp: tuple[str, int] | None = None
     """Also send every aircraft's HIL_STATE_QUATERNION here (sysid i+1), for the recorder."""
+    faults: tuple[FaultSpec, ...] = ()
+    """The scenario's [[faults]]; the world injects the sensor and wind ones (sim/faults.py)."""
+    ids: Sequence[int] | None = None
+    """Aircraft ids of ``initial`` when this world owns a share of a swarm split over several
+    worlds (default 0..n-1): id i listens on ``base_port + i``, sends truth as sysid i+1 and
+    seeds its airframe and sensors with i, exactly as in a world that owns them all."""
+    stop_file: str | None = None
+    """Several worlds: the one owning the goal's aircraft writes the stop step here when that
+    aircraft reaches the goal; the others read it and stop on that same step."""
 
 
 @dataclass
@@ -75,6 +96,12 @@ class WorldReport:
     bad_frames: list[int] = field(default_factory=list)
     stale_replies: list[int] = field(default_factory=list)
     frames_ok: list[int] = field(default_factory=list)
+    lost_links: dict[int, dict[str, object]] = field(default_factory=dict)
+    """SIM_LINK_LOSS = 1: each autopilot left behind, with the step, time and reason."""
+    faults: list[dict[str, object]] = field(default_factory=list)
+    wall_at_s: list[float] = field(default_factory=list)
+    """Item k: the wall time (monotonic, system-wide on Linux) at which simulated second k + 1
+    was reached; shows how the worlds of one swarm kept in step (docs/architecture.md)."""
 
     @property
     def real_time_factor(self) -> float:
@@ -89,7 +116,9 @@ class Fleet:
     """
 
     def __init__(self, origin: GeoOrigin, initial: Sequence[InitialCondition],
-                 wind: WindConfig, seed: int, params: ParamStore) -> None:
+                 wind: WindConfig, seed: int, params: ParamStore,
+                 ids: Sequence[int] | None = None) -> None:
+        ids = list(range(len(initial))) if ids is None else list(ids)
         self.rate_hz = int(params["SIM_RATE_HZ"])
         self.dt_s = 1.0 / self.rate_hz
         truth_hz = int(params["SIM_TRUTH_HZ"])
@@ -98,7 +127,7 @@ class Fleet:
         self.airframes: list[Airframe] = []
         self.sensors: list[SensorSuite] = []
         try:
-            for i, ic in enumerate(initial):
+            for i, ic in zip(ids, initial, strict=True):
                 # Airframe trims an air start itself, so the autopilot takes over a flying
                 # aircraft in equilibrium.
                 af = Airframe(origin, ic, dt_s=self.dt_s, wind=wind, seed=seed * 1000 + i)
@@ -149,21 +178,42 @@ class World:
         p = config.params
         self.links: list[HilLink] = []
         self.fleet: Fleet | None = None
+        rate, hil = int(p["SIM_RATE_HZ"]), int(p["SIM_HIL_HZ"])
+        if hil > rate or rate % hil:
+            raise SimError(f"SIM_HIL_HZ = {hil} must divide SIM_RATE_HZ = {rate}")
+        self.substeps = rate // hil
+        """Physics steps per HIL exchange: the autopilot's answer holds over all of them, as a
+        PX4 lockstep simulator steps its physics at 250 Hz but talks HIL at a lower rate. Halving
+        the exchanges halves every process's wake-ups, frames and estimator updates."""
+        self.ids = list(range(len(config.initial))) if config.ids is None else list(config.ids)
+        if len(self.ids) != len(config.initial) or len(set(self.ids)) != len(self.ids):
+            raise SimError(f"aircraft ids {self.ids} do not name {len(config.initial)} "
+                           "distinct airframes")
         try:
-            for i in range(len(config.initial)):
+            for i in self.ids:
                 self.links.append(HilLink(HilEndpoint(i, config.host, config.base_port + i)))
-            self.fleet = Fleet(config.origin, config.initial, config.wind, config.seed, p)
+            self.fleet = Fleet(config.origin, config.initial, config.wind, config.seed, p,
+                               self.ids)
         except Exception:
             self.close()
             raise
         self.rate_hz = self.fleet.rate_hz
         self.dt_s = self.fleet.dt_s
+        # Truth goes out on exchange steps only: keep its period a whole number of exchanges.
+        te = self.fleet._truth_every
+        if te:
+            self.fleet._truth_every = -(-te // self.substeps) * self.substeps
+        self._hold: list[ActuatorControls | None] = [None] * len(self.links)
         self.airframes = self.fleet.airframes
         self.sensors = self.fleet.sensors
         self._selector = selectors.DefaultSelector()
         self._stop = False
+        self._stop_step: int | None = None
         self._truth_out: TruthSender | None = (
-            TruthSender(config.truth_udp, len(config.initial)) if config.truth_udp else None)
+            TruthSender(config.truth_udp, self.ids) if config.truth_udp else None)
+        self._faults = WorldFaults(config.faults)
+        self.lost: dict[int, dict[str, object]] = {}
+        """Links left behind (SIM_LINK_LOSS = 1): no more sensors sent, no answer awaited."""
 
     @property
     def step_count(self) -> int:
@@ -197,19 +247,50 @@ class World:
         log.info("all %d autopilots connected", len(self.links))
 
     def step(self) -> None:
-        """One lockstep step: sensors out, every answer in, physics forward by dt."""
+        """One lockstep exchange: sensors out, every answer in, physics forward by
+        ``substeps`` dt (``step_count`` counts physics steps)."""
         assert self.fleet is not None
         now_us = self.fleet.time_us
+        self._faults.apply(now_us / 1e6, self.fleet.airframes, self.fleet.sensors, self.ids)
         sensed = self.fleet.sense()
         for i, (lk, (imu, gps, truth)) in enumerate(zip(self.links, sensed, strict=True)):
-            lk.send(imu, gps, truth)
+            if i not in self.lost:
+                try:
+                    lk.send(imu, gps, truth)
+                except SimError as exc:
+                    self._lose(i, str(exc))
             if truth is not None and self._truth_out is not None:
                 self._truth_out.send(i, truth)
         self._await_replies(now_us)
         self.fleet.advance([lk.latest for lk in self.links])
+        for _ in range(self.substeps - 1):
+            self.fleet.advance(self._hold)  # None: the answer holds until the next exchange
+
+    def _lose(self, i: int, reason: str) -> None:
+        """Leave link i behind (SIM_LINK_LOSS = 1), or stop the world with the reason."""
+        if not int(self.config.params["SIM_LINK_LOSS"]) or len(self.lost) + 1 >= len(self.links):
+            raise SimError(reason)
+        assert self.fleet is not None
+        self.lost[i] = {"step": self.step_count, "time_s": self.fleet.time_us / 1e6,
+                        "reason": reason}
+        lk = self.links[i]
+        if lk.peer is not None:
+            try:
+                self._selector.unregister(lk.peer)
+            except (KeyError, ValueError):
+                pass
+        log.error("%s; going on without it (its airframe keeps its last actuator commands)",
+                  reason)
+
+    def _receive(self, i: int, now_us: int) -> bool:
+        try:
+            return self.links[i].receive(now_us)
+        except SimError as exc:
+            self._lose(i, str(exc))
+            return True
 
     def _await_replies(self, now_us: int) -> None:
-        waiting = set(range(len(self.links)))
+        waiting = set(range(len(self.links))) - set(self.lost)
         p = self.config.params
         start = self._wall()
         deadline = start + float(p["SIM_REPLY_TMO_S"])
@@ -219,11 +300,13 @@ class World:
             timeout = max(0.0, min(deadline, last_progress + unstick_after) - self._wall())
             for key, _ in self._selector.select(timeout):
                 i = key.data
-                if i in waiting and self.links[i].receive(now_us):
+                if i in self.lost:
+                    continue
+                if i in waiting and self._receive(i, now_us):
                     waiting.discard(i)
                     last_progress = self._wall()
                 elif i not in waiting:
-                    self.links[i].receive(now_us)  # drain early frames of a finished link
+                    self._receive(i, now_us)  # drain early frames of a finished link
             if not waiting:
                 return
             t = self._wall()
@@ -234,6 +317,11 @@ class World:
                 last_progress = t
             if t > deadline:
                 names = ", ".join(self.links[i].endpoint.name for i in sorted(waiting))
+                if int(p["SIM_LINK_LOSS"]) and len(self.lost) + len(waiting) < len(self.links):
+                    for i in sorted(waiting):
+                        self._lose(i, f"{self.links[i].endpoint.name} did not answer step "
+                                      f"{self.step_count} within {p['SIM_REPLY_TMO_S']} s")
+                    return
                 raise LinkTimeout(
                     f"{names} did not answer step {self.step_count} (t = {now_us / 1e6:.3f} s) "
                     f"within {p['SIM_REPLY_TMO_S']} s"
@@ -251,16 +339,10 @@ class World:
             goal = self.config.stop_at_goal
             while self.step_count < n_steps and not self._stop:
                 self.step()
-                if goal is not None:
-                    t_s = self.step_count * self.dt_s
-                    if report.goal_time_s is None:
-                        p = self.truths[goal[0]].position_ned_m
-                        if math.hypot(p[0] - goal[1], p[1] - goal[2]) <= goal[3]:
-                            report.goal_time_s = t_s
-                            log.info("aircraft %d reached the goal at t = %.1f s", goal[0], t_s)
-                    elif t_s >= report.goal_time_s + goal[4]:
-                        report.stopped_by = "goal"
-                        break
+                if self.step_count % self.rate_hz == 0:
+                    report.wall_at_s.append(self._wall())
+                if goal is not None and self._goal_stop(report, goal):
+                    break
                 if on_step is not None:
                     on_step(self)
                 if speed > 0:
@@ -279,8 +361,49 @@ class World:
             report.bad_frames = [lk.stats.bad_frames for lk in self.links]
             report.stale_replies = [lk.stale_replies for lk in self.links]
             report.frames_ok = [lk.stats.frames_ok for lk in self.links]
+            report.lost_links = {self.ids[i]: v for i, v in self.lost.items()}
+            report.faults = list(self._faults.log)
             self.last_report = report
         return report
+
+    def _goal_stop(self, report: WorldReport, goal: tuple[int, float, float, float, float]
+                   ) -> bool:
+        """After a step: True when the run ends at the goal, on the same step in every world.
+
+        The world owning the goal's aircraft decides from its truth; with ``stop_file`` it
+        publishes the stop step there and the other worlds stop on it. They cannot be past it
+        when it appears: their companions wait every outer step for the plans of the owner's
+        companions, so no world runs more than about one outer step ahead of another, far less
+        than ``after_goal_s``.
+        """
+        if self._stop_step is None:
+            if goal[0] in self.ids:
+                t_s = self.step_count * self.dt_s
+                p = self.truths[self.ids.index(goal[0])].position_ned_m
+                if math.hypot(p[0] - goal[1], p[1] - goal[2]) <= goal[3]:
+                    report.goal_time_s = t_s
+                    log.info("aircraft %d reached the goal at t = %.1f s", goal[0], t_s)
+                    k = self.step_count + 1
+                    while k * self.dt_s < t_s + goal[4]:  # the first step goal[4] s later
+                        k += 1
+                    self._stop_step = k
+                    if self.config.stop_file:
+                        tmp = f"{self.config.stop_file}.tmp"
+                        with open(tmp, "w") as f:
+                            json.dump({"stop_step": k, "goal_time_s": t_s}, f)
+                        os.replace(tmp, self.config.stop_file)  # readers never see half
+            elif self.config.stop_file and os.path.exists(self.config.stop_file):
+                with open(self.config.stop_file) as f:
+                    d = json.load(f)
+                self._stop_step = int(d["stop_step"])
+                report.goal_time_s = float(d["goal_time_s"])
+                if self._stop_step < self.step_count:
+                    log.error("stop step %d read at step %d: this world ran ahead of the goal's "
+                              "world", self._stop_step, self.step_count)
+        if self._stop_step is not None and self.step_count >= self._stop_step:
+            report.stopped_by = "goal"
+            return True
+        return False
 
     def close(self) -> None:
         for lk in self.links:

@@ -31,6 +31,7 @@ Its convex inner approximation is the intersection of
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -85,12 +86,20 @@ def circumscribed_polytope(
     offsets : (r,) array
         ``c_k = n_k . centre + d``, so that "outside edge k" is ``n_k . z >= c_k``.
     """
+    normals = _normals(int(edges), float(phase_rad)).copy()
+    offsets = normals @ np.asarray(centre, dtype=float) + float(radius)
+    return normals, offsets
+
+
+@functools.lru_cache(maxsize=64)
+def _normals(edges: int, phase_rad: float) -> Array:
+    """Outward unit normals of the regular ``edges``-gon (read-only: shared by every call)."""
     if edges < 3:
         raise ValueError(f"a polytope needs at least 3 edges, got {edges}")
     angles = phase_rad + 2.0 * math.pi * np.arange(edges) / edges
     normals = np.column_stack((np.cos(angles), np.sin(angles)))
-    offsets = normals @ np.asarray(centre, dtype=float) + float(radius)
-    return normals, offsets
+    normals.setflags(write=False)
+    return normals
 
 
 def polytope_vertices(centre: Array, radius: float, edges: int, phase_rad: float = 0.0) -> Array:
@@ -135,7 +144,8 @@ def avoidance_halfplane(
     c : float
         Offset; the new point must satisfy ``n . z >= c``.
     """
-    normals, offsets = circumscribed_polytope(centre, radius, edges, phase_rad)
+    normals = _normals(int(edges), float(phase_rad))  # the polytope's, without a copy
+    offsets = normals @ np.asarray(centre, dtype=float) + float(radius)
     k = select_edge(normals, offsets, z_prev)
     return normals[k].copy(), float(offsets[k])
 

@@ -442,7 +442,7 @@ class TubeMPC:
         """
         x, xr, ur = self._check(x_measured, x_ref_window, u_ref_window)
         self.step_count += 1
-        if np.all(np.isfinite(x)) and np.all(np.isfinite(xr)) and np.all(np.isfinite(ur)):
+        if np.isfinite(x).all() and np.isfinite(xr).all() and np.isfinite(ur).all():
             prob, yoff = self._problem(x, xr, ur)
             res = self.solver.solve(prob)
         else:
@@ -468,7 +468,7 @@ class TubeMPC:
         x_hat = xr + D
         u_hat = ur + V
         u = self._clip(u_hat[0] + self.K @ (x - x_hat[0]))
-        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(x_hat))):
+        if not (np.isfinite(u).all() and np.isfinite(x_hat).all()):
             return None
         self._plan = (x_hat, u_hat)
         self._shifts = 0

@@ -114,8 +114,9 @@ class DmpcPlanner:
         self.window.popleft()
         self.steps += 1
         u = res.applied_u
-        pos = (float(x[0]), float(x[2])) if np.all(np.isfinite(x)) else (math.nan, math.nan)
-        vel = (float(x[1]), float(x[3])) if np.all(np.isfinite(x)) else (math.nan, math.nan)
+        x_ok = bool(np.isfinite(x).all())
+        pos = (float(x[0]), float(x[2])) if x_ok else (math.nan, math.nan)
+        vel = (float(x[1]), float(x[3])) if x_ok else (math.nan, math.nan)
         plan = self.gen.plan(t_s, t_s + self.N * self.tau,
                              position_ne_m=np.array(pos) if math.isfinite(pos[0]) else None,
                              velocity_ne_m_s=np.array(vel) if math.isfinite(vel[0]) else None)

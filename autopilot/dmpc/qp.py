@@ -16,6 +16,8 @@ Back ends, chosen by name (see :data:`SOLVER_NAMES` and the ``DMPC_SOLVER`` para
   solves). When it is on, it is switched on only after a first solve: 0.8.0 segfaults when
   WARM_START_WITH_PREVIOUS_RESULT is set before any solve.
 * ``"qpsolvers:<name>"`` -- ``qpsolvers.solve_problem`` with solver ``<name>`` (stateless).
+* ``"exact2d"`` -- :class:`PlanarSolver`, exact and in numpy, for two unknowns only: the
+  reference layer's waypoint QP (its default, ``DMPC_WP_SOLVER``), not the tube MPC.
 
 No solve raises and none returns a non-finite solution: bad data, solver exceptions, failed or
 infeasible solves and solutions that violate the constraints all come back as a
@@ -27,6 +29,7 @@ instrument, the only place in the package that reads a clock).
 from __future__ import annotations
 
 import enum
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -77,9 +80,9 @@ class QPProblem:
     def is_finite(self) -> bool:
         """Data usable at all: H, f, A finite and no NaN bound (infinite bounds are fine)."""
         return bool(
-            np.all(np.isfinite(self.H)) and np.all(np.isfinite(self.f))
-            and np.all(np.isfinite(self.A))
-            and not np.any(np.isnan(self.lo)) and not np.any(np.isnan(self.hi))
+            np.isfinite(self.H).all() and np.isfinite(self.f).all()
+            and np.isfinite(self.A).all()
+            and not np.isnan(self.lo).any() and not np.isnan(self.hi).any()
         )
 
     def violation(self, z: FloatArray) -> float:
@@ -145,7 +148,7 @@ def _finish(
     dt = clock() - t0
     if ok and x is not None:
         z = np.asarray(x, dtype=float).reshape(-1)
-        if z.shape == (problem.n,) and np.all(np.isfinite(z)) and problem.violation(z) <= FEAS_TOL:
+        if z.shape == (problem.n,) and np.isfinite(z).all() and problem.violation(z) <= FEAS_TOL:
             active: tuple[int, ...] = ()
             if lam is not None:
                 la = np.asarray(lam, dtype=float).reshape(-1)
@@ -349,6 +352,138 @@ class QpsolversSolver:
                        f"qpsolvers:{self.solver} found={sol.found}")
 
 
+PLANAR_TOL = 1e-9  # feasibility tolerance of the exact planar solver (scaled by 1 + |bound|)
+
+
+@dataclass
+class PlanarSolver:
+    """Exact solver for QPs in two unknowns (the reference layer's waypoint QP).
+
+    Seidel's incremental method for a strictly convex cost (an LP-type problem): take the rows
+    one by one, keeping the optimum ``z_k`` of the first ``k``. When row ``k + 1`` holds at
+    ``z_k``, ``z_{k+1} = z_k``. When it does not, the new optimum lies on its line (the segment
+    from ``z_k`` to it crosses the line, and the cost is convex), so it is the minimiser of the
+    cost on that line within the first ``k`` rows: on the line the cost is a parabola in the
+    arc parameter ``t`` with its vertex at the projection of the unconstrained minimiser ``u``
+    in the metric of ``P``, the earlier rows cut the line to an interval ``[t_lo, t_hi]``, and
+    the minimiser is the vertex clamped into it (a vertex of two rows when clamped). An empty
+    interval means no point meets the first ``k + 1`` rows: INFEASIBLE.
+
+    Plain floats: for the 10 to 40 rows of the waypoint QP numpy's per-call overhead costs more
+    than the arithmetic, and a row that holds costs four multiplications. Exact up to rounding
+    (rows are taken as met within ``PLANAR_TOL (1 + |h|)``); checked against DAQP and proxsuite
+    on random and hand-made problems in ``tests/unit/test_dmpc_planar.py``. Stateless.
+    """
+
+    clock: Clock = time.perf_counter
+    name: str = "exact2d"
+
+    def reset(self) -> None:
+        """Stateless: nothing to drop."""
+
+    def _fail(self, t0: float, status: SolveStatus, message: str) -> QPResult:
+        return QPResult(status, None, None, self.clock() - t0, 0, (), self.name, message)
+
+    def solve(self, problem: QPProblem) -> QPResult:
+        t0 = self.clock()
+        if problem.H.shape != (2, 2) or problem.A.ndim != 2 or problem.A.shape[1] != 2:
+            return self._fail(t0, SolveStatus.FAILED, "exact2d: want two unknowns")
+        (p00, p01a), (p10, p11) = problem.H.tolist()
+        f0, f1 = problem.f.tolist()
+        p01 = 0.5 * (p01a + p10)
+        # One-sided rows g . z <= h with the row of A they came from.
+        rows: list[tuple[float, float, float, int]]
+        if bool(np.isneginf(problem.lo).all()):  # the waypoint QP's form: G z <= h
+            rows = [(a0, a1, hh, k) for k, ((a0, a1), hh) in enumerate(
+                zip(problem.A.tolist(), problem.hi.tolist(), strict=True))]
+        else:
+            rows = []
+            for k, ((a0, a1), lo, hi) in enumerate(zip(
+                    problem.A.tolist(), problem.lo.tolist(), problem.hi.tolist(), strict=True)):
+                if math.isnan(lo) or math.isnan(hi):
+                    return self._fail(t0, SolveStatus.FAILED, "non-finite problem data")
+                if hi < math.inf:
+                    rows.append((a0, a1, hi, k))
+                if lo > -math.inf:
+                    rows.append((-a0, -a1, -lo, k))
+        # One sum catches any NaN or infinity (inf - inf is NaN); only a sum beyond 1e308 of
+        # finite rows would be refused wrongly, and is no waypoint problem.
+        if not math.isfinite(p00 + p01 + p11 + f0 + f1 + sum(
+                g0 + g1 + hh for g0, g1, hh, _ in rows)):
+            return self._fail(t0, SolveStatus.FAILED, "non-finite problem data")
+        det = p00 * p11 - p01 * p01
+        if not (p00 > 0.0 and det > 1e-12 * p00 * p11):
+            return self._fail(t0, SolveStatus.FAILED,
+                              f"exact2d: H not positive definite (det {det:.3g})")
+        i00, i01, i11 = p11 / det, -p01 / det, p00 / det  # P^-1
+        u0, u1 = -(i00 * f0 + i01 * f1), -(i01 * f0 + i11 * f1)
+        z0, z1 = u0, u1
+        line, clamp = -1, -1  # rows the present optimum lies on
+        tols = [PLANAR_TOL * (1.0 + abs(hh)) for _, _, hh, _ in rows]
+        for k, (g0, g1, hk, _) in enumerate(rows):
+            r = g0 * z0 + g1 * z1 - hk
+            if r <= tols[k]:
+                continue
+            # The optimum moves onto line k: project u onto it, clamp by rows 0..k-1.
+            w0, w1 = i00 * g0 + i01 * g1, i01 * g0 + i11 * g1  # P^-1 g
+            gpg = g0 * w0 + g1 * w1
+            if not gpg > 0.0:  # a zero row violated: 0 <= h < 0
+                return self._fail(t0, SolveStatus.INFEASIBLE, "exact2d: zero row violated")
+            lam = (g0 * u0 + g1 * u1 - hk) / gpg
+            c0, c1 = u0 - lam * w0, u1 - lam * w1
+            d0, d1 = -g1, g0  # along line k
+            eps = 1e-12 * math.hypot(g0, g1)
+            t_lo, t_hi, j_lo, j_hi = -math.inf, math.inf, -1, -1
+            for j in range(k):
+                a0, a1, hj, _ = rows[j]
+                a = a0 * d0 + a1 * d1
+                b = hj - (a0 * c0 + a1 * c1) + tols[j]
+                if -eps * (abs(a0) + abs(a1)) <= a <= eps * (abs(a0) + abs(a1)):
+                    if b < 0.0:  # parallel to line k and excluding it
+                        return self._fail(t0, SolveStatus.INFEASIBLE,
+                                          "exact2d: no feasible point")
+                elif a > 0.0:  # a t <= b
+                    if b / a < t_hi:
+                        t_hi, j_hi = b / a, j
+                elif b / a > t_lo:  # a < 0: t >= b / a
+                    t_lo, j_lo = b / a, j
+            if t_lo > t_hi:
+                return self._fail(t0, SolveStatus.INFEASIBLE, "exact2d: no feasible point")
+            line = k
+            if t_lo <= 0.0 <= t_hi:
+                z0, z1, clamp = c0, c1, -1
+                continue
+            # Clamped: the vertex of rows k and j (exact, not the tolerance-widened bound).
+            j = j_lo if t_lo > 0.0 else j_hi
+            a0, a1, hj, _ = rows[j]
+            dd = g0 * a1 - g1 * a0
+            z0, z1, clamp = (hk * a1 - hj * g1) / dd, (g0 * hj - a0 * hk) / dd, j
+        act: tuple[tuple[int, float], ...] = ()
+        e0, e1 = -(p00 * z0 + p01 * z1 + f0), -(p01 * z0 + p11 * z1 + f1)  # = sum lam g
+        if line >= 0 and clamp >= 0:
+            g0, g1, _, kl = rows[line]
+            a0, a1, _, kc = rows[clamp]
+            dd = g0 * a1 - g1 * a0
+            act = ((kl, (e0 * a1 - e1 * a0) / dd), (kc, (g0 * e1 - g1 * e0) / dd))
+        elif line >= 0:
+            g0, g1, _, kl = rows[line]
+            act = ((kl, (e0 * g0 + e1 * g1) / (g0 * g0 + g1 * g1)),)
+        return self._done(problem, t0, z0, z1, act, "optimal")
+
+    def _done(self, problem: QPProblem, t0: float, z0: float, z1: float,
+              act: tuple[tuple[int, float], ...], message: str) -> QPResult:
+        z = np.array([z0, z1])
+        if not (math.isfinite(z0) and math.isfinite(z1)):
+            return self._fail(t0, SolveStatus.FAILED, "exact2d: non-finite solution")
+        (p00, p01), (p10, p11) = problem.H.tolist()
+        f0, f1 = problem.f.tolist()
+        obj = 0.5 * (p00 * z0 * z0 + (p01 + p10) * z0 * z1 + p11 * z1 * z1) + f0 * z0 + f1 * z1
+        # Rows of A with a positive multiplier (a two-sided row appears once).
+        active = tuple(sorted({k for k, la in act if la > 0.0}))
+        return QPResult(SolveStatus.OPTIMAL, z, obj, self.clock() - t0, len(act), active,
+                        self.name, message)
+
+
 SOLVER_NAMES: dict[int, str] = {
     0: "daqp",
     1: "proxsuite",
@@ -359,7 +494,8 @@ SOLVER_NAMES: dict[int, str] = {
 
 
 def make_solver(name: str, clock: Clock = time.perf_counter) -> QPSolver:
-    """Back end by name: ``"daqp"``, ``"proxsuite"`` or ``"qpsolvers:<solver>"``.
+    """Back end by name: ``"daqp"``, ``"proxsuite"``, ``"qpsolvers:<solver>"`` or ``"exact2d"``
+    (:class:`PlanarSolver`, two unknowns only: the reference layer's waypoint QP).
 
     Tolerances are set tight (1e-9) so that every back end agrees to 1e-6 on the solution.
     """
@@ -367,6 +503,8 @@ def make_solver(name: str, clock: Clock = time.perf_counter) -> QPSolver:
         return DaqpSolver(clock=clock)
     if name == "proxsuite":
         return ProxsuiteSolver(clock=clock)
+    if name == "exact2d":
+        return PlanarSolver(clock=clock)
     if name.startswith("qpsolvers:"):
         sub = name.split(":", 1)[1]
         settings: dict[str, Any] = {}

@@ -59,7 +59,10 @@ from autopilot.params import Param
 Array = NDArray[np.float64]
 
 G0 = 9.80665
-SOLVERS = tuple(SOLVER_NAMES[k] for k in sorted(SOLVER_NAMES))
+PLANAR = "exact2d"
+SOLVERS = (*(SOLVER_NAMES[k] for k in sorted(SOLVER_NAMES)), PLANAR)
+"""Back ends of the waypoint QP: those of the tube MPC (``DMPC_SOLVER``), then the exact planar
+solver (:class:`autopilot.dmpc.qp.PlanarSolver`), the default."""
 
 PARAMS = (
     Param("DMPC_GAMMA", 1.0, "1/m^2", 1e-6, 1e6,
@@ -90,9 +93,11 @@ PARAMS = (
     Param("DMPC_CUTOFF_M", 3000.0, "m", 0.0, 1e6,
           "Neighbours whose avoidance circle is farther than this from the previous point are "
           "ignored; never less than 2 d_max. Keep >= 2 V_CRUISE N tau."),
-    Param("DMPC_WP_SOLVER", 0, "", 0, len(SOLVERS) - 1,
+    Param("DMPC_WP_SOLVER", SOLVERS.index(PLANAR), "", 0, len(SOLVERS) - 1,
           "QP solver of the waypoint step: " + ", ".join(
-              f"{k} {n}" for k, n in enumerate(SOLVERS)) + " (as DMPC_SOLVER).", int),
+              f"{k} {n}" for k, n in enumerate(SOLVERS)) + " (0-3 as DMPC_SOLVER; "
+          f"{SOLVERS.index(PLANAR)} the exact two-variable solver, DAQP for the soft "
+          "look-ahead QP's three).", int),
     Param("DMPC_FORM_LEAD", 1, "", 0, 1,
           "1: advance the leader's point in (4) to the new point's time and lead it by the "
           "gamma lag (no steady formation error); 0: eq. (4) as printed.", int),
@@ -169,7 +174,7 @@ class WaypointConfig:
     psi_dot_max_rad_s: float = 0.123
     chords: int = 4
     cutoff_m: float = 3000.0
-    solver: str = "daqp"
+    solver: str = PLANAR
     form_lead: bool = True
     turn_look: bool = True
     turn_slices: int = 5
@@ -277,6 +282,9 @@ class WaypointResult:
     """The goal or formation point the cost pulled towards (NaN-free; ``point`` if none)."""
     notes: tuple[str, ...] = ()
     """Inputs ignored or replaced (non-finite neighbours, obstacles, goal, missing leader)."""
+    n_near: int = 0
+    """Neighbours inside the cut-off ``DMPC_CUTOFF_M`` (those that got a row 1a): what the
+    step's cost grows with."""
 
     @property
     def is_fallback(self) -> bool:
@@ -288,10 +296,23 @@ class WaypointResult:
 
 
 def _finite(*xs: object) -> bool:
-    try:
-        return all(bool(np.all(np.isfinite(np.asarray(x, dtype=float)))) for x in xs)
-    except (TypeError, ValueError):
-        return False
+    for x in xs:
+        # Plain numbers and flat tuples of them (message fields) without numpy: this runs
+        # tens of times per step.
+        if type(x) is float or type(x) is int:
+            if not math.isfinite(x):
+                return False
+            continue
+        if type(x) is tuple and all(type(v) is float or type(v) is int for v in x):
+            if not all(math.isfinite(v) for v in x):
+                return False
+            continue
+        try:
+            if not bool(np.isfinite(np.asarray(x, dtype=float)).all()):
+                return False
+        except (TypeError, ValueError):
+            return False
+    return True
 
 
 def formation_point(
@@ -411,6 +432,8 @@ class _Rows:
     G: list[Array] = field(default_factory=list)
     h: list[float] = field(default_factory=list)
     labels: list[str] = field(default_factory=list)
+    _memo: tuple[int, Array, Array] | None = field(default=None, repr=False, compare=False)
+    """:meth:`arrays` of the first ``n`` rows (rows are only ever appended)."""
 
     def add(self, g: Array, hv: float, label: str) -> None:
         self.G.append(np.asarray(g, dtype=float))
@@ -423,9 +446,14 @@ class _Rows:
         self.labels += other.labels
 
     def arrays(self) -> tuple[Array, Array]:
+        """``(G, h)`` as arrays, kept until a row is added (a step asks for the same rows in
+        several stages). Treat them as read-only."""
         if not self.G:
             return np.zeros((0, 2)), np.zeros(0)
-        return np.vstack(self.G), np.asarray(self.h, dtype=float)
+        if self._memo is None or self._memo[0] != len(self.G):
+            self._memo = (len(self.G), np.array(self.G, dtype=float).reshape(-1, 2),
+                          np.asarray(self.h, dtype=float))
+        return self._memo[1], self._memo[2]
 
 
 @dataclass(frozen=True)
@@ -445,6 +473,8 @@ class _Hazard:
     """The true minimum: ``R_i + R_j + travel`` for an aircraft (travel: the cover of its next
     point, never given up), ``R_obs + R_i`` for an obstacle; a fallback never plans inside it
     while B has a point outside."""
+    edge: tuple[Array, float] | None = field(default=None, compare=False, repr=False)
+    """Memo of :func:`_obstacle_edge`."""
 
 
 def _hazard_row(hz: _Hazard, right_rule: bool, own_step: Array, closing_min: float
@@ -461,7 +491,7 @@ def _hazard_row(hz: _Hazard, right_rule: bool, own_step: Array, closing_min: flo
     head-on, as the rules of the air have both aircraft do.
     """
     if hz.is_obstacle:
-        n, c = geo.avoidance_halfplane(hz.centre, hz.radius, hz.edges, np.zeros(2))
+        n, c = _obstacle_edge(hz)
         return -n, -c
     rng = float(np.hypot(*hz.centre))
     los = geo.heading_of(-hz.centre)  # from the hazard to us
@@ -471,19 +501,14 @@ def _hazard_row(hz: _Hazard, right_rule: bool, own_step: Array, closing_min: flo
     return -n, -(float(n @ hz.centre) + hz.radius)
 
 
-def _turn_margin(n: Array, lo: float, hi: float, r_turn: float) -> float:
-    """Room a turn of radius ``r_turn`` needs to stay outside a line of outward normal ``n``.
-
-    From heading ``beta`` at angle asin(a) to the line (``a = -n . u(beta)``, the approach), a
-    turn away penetrates ``r_turn (1 - cos)`` towards it; take the worst heading in ``[lo, hi]``.
-    """
-    toward = geo.heading_of(-n)
-    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    off = abs(geo.wrap_pi(toward - mid))
-    a = 1.0 if off <= half else math.cos(min(off - half, math.pi))
-    if a <= 0.0:
-        return 0.0
-    return r_turn * (1.0 - math.sqrt(max(0.0, 1.0 - a * a)))
+def _obstacle_edge(hz: _Hazard) -> tuple[Array, float]:
+    """(6)-(7) for an obstacle from the previous point (the origin): ``n . w >= c``. Selected
+    once per hazard: the row (1b), the look-ahead and the fallback all use it."""
+    if hz.edge is None:
+        object.__setattr__(hz, "edge", geo.avoidance_halfplane(
+            hz.centre, hz.radius, hz.edges, np.zeros(2)))
+    assert hz.edge is not None
+    return hz.edge
 
 
 def _solve_qp(
@@ -651,6 +676,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         c_before = obstacle_centre(ob, inp.point_time_s - cfg.tau_s) - p
         hazards.append(_Hazard(f"1b:obs{ob.obstacle_id}", c, d, cfg.edges_obs, True,
                                c - c_before, d, ob.radius_m + cfg.r_uav_m))
+    n_near = sum(not hz.is_obstacle for hz in hazards)
     # Our own last step (the relative motion decides; at full speed when unknown).
     own_step = step_prev if _finite(step_prev) and float(np.hypot(*step_prev)) > 1e-6 else (
         d_hi * geo.unit(theta))
@@ -664,8 +690,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     if inp.region_z is not None:
         Hz, hz_ = (np.asarray(a, dtype=float) for a in inp.region_z)
         if Hz.ndim == 2 and Hz.shape[1] == 2 and hz_.shape == (Hz.shape[0],) and _finite(Hz, hz_):
-            for k in range(Hz.shape[0]):
-                rows_z.add(Hz[k], hz_[k] - Hz[k] @ p, f"1d:{k}")
+            rows_z = _Rows(list(Hz), (hz_ - Hz @ p).tolist(),
+                           [f"1d:{k}" for k in range(Hz.shape[0])])
         else:
             notes.append("1d:invalid")
 
@@ -755,8 +781,21 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
 
     # A fresh (stateless to the caller) back end per step: the rows change every step anyway.
     solver = make_solver(cfg.solver)
+    # The soft look-ahead QP has a slack, three unknowns: a general back end for it.
+    soft_solver = make_solver("daqp") if cfg.solver == PLANAR else solver
 
     has_obs = any(hz.is_obstacle for hz in hazards)
+    # The look-ahead's obstacle edges do not depend on the slice: select them (6) once. A
+    # moving obstacle's edge comes towards us while we turn: its room is scaled up to 2x by
+    # its closing speed.
+    look_edges = [
+        (n, c, f"look:{hz.label}", 1.0 + min(max(float(n @ hz.step) / cfg.d_max, 0.0), 1.0))
+        for hz in hazards if hz.is_obstacle
+        for n, c in (_obstacle_edge(hz),)
+    ]
+
+    # Slices by (look_obs, look_e), with whether none of their look-ahead rows can bind.
+    slice_cache: dict[tuple[bool, bool], tuple[list[_Rows], bool]] = {}
 
     def solve(
         rows: _Rows, look_obs: bool, look_e: bool, look_vo: bool, soft: bool = False
@@ -769,41 +808,38 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         look_e = look_e and bool(e_edges) and any(lab.startswith("1e:") for lab in rows.labels)
         if not ((look_obs and has_obs) or look_e):
             G, h = rows.arrays()
-            w = _solve_qp(P, q, G, h, solver, qp_time)
+            w = _solve_qp(P, q, *_needed(G, h, d_hi), solver, qp_time)
             return None if w is None else (w, rows)
         # Turn look-ahead: one QP per direction slice of B, obstacle edges pushed out by the
         # turn room from the slice's worst heading; keep the cheapest.
-        k = max(1, cfg.turn_slices)
+        G0, h0 = rows.arrays()
+        key = (look_obs, look_e)
+        if key not in slice_cache:
+            sl_ = _slice_rows(theta, psi_look, max(1, cfg.turn_slices), r_turn,
+                              look_edges if look_obs else [], e_edges if look_e else [])
+            slice_cache[key] = (sl_, all(not bool(np.any(_needed_mask(*ex.arrays(), d_hi)[2:]))
+                                         for ex in sl_))
+        slices, idle = slice_cache[key]
+        if idle:
+            # No look-ahead row can bind anywhere in B (every hazard is far): the slices only
+            # split B's directions, and the cheapest of k QPs over the pieces is the one QP
+            # over their union, the sector between the outer direction rows. (A soft slice
+            # would find zero slack: the same point.)
+            both = _Rows()
+            both.extend(rows)
+            last, first = slices[-1], slices[0]
+            both.add(last.G[0], 0.0, last.labels[0])
+            both.add(first.G[1], 0.0, first.labels[1])
+            G, h = both.arrays()
+            w = _solve_qp(P, q, *_needed(G, h, d_hi), solver, qp_time)
+            return None if w is None else (w, both)
         best: tuple[float, Array, _Rows] | None = None
-        for j in range(k):
-            lo = theta - psi_look + 2.0 * psi_look * j / k
-            hi = theta - psi_look + 2.0 * psi_look * (j + 1) / k
-            extra = _Rows()
-            ul, uh = geo.unit(hi), geo.unit(lo)
-            extra.add(np.array([-ul[1], ul[0]]), 0.0, f"look:slice{j}+")
-            extra.add(-np.array([-uh[1], uh[0]]), 0.0, f"look:slice{j}-")
-            for hz in hazards if look_obs else ():
-                if not hz.is_obstacle:
-                    continue  # aircraft: the right-hand edge rule and the VO rows instead
-                n, c = geo.avoidance_halfplane(hz.centre, hz.radius, hz.edges, zero)
-                # A moving obstacle's edge comes towards us while we turn: scale the room up
-                # to 2x by its closing speed.
-                closing = float(n @ hz.step) / cfg.d_max
-                m = (1.0 + min(max(closing, 0.0), 1.0)) * _turn_margin(n, lo, hi, r_turn)
-                if m > 0.0:
-                    extra.add(-n, -(c + m), f"look:{hz.label}")
-            # The formation points move with the leader: the same room for them.
-            for n, c, lab in e_edges if look_e else ():
-                m = _turn_margin(n, lo, hi, r_turn)
-                if m > 0.0:
-                    extra.add(-n, -(c + m), f"look:{lab}")
-            rr = _Rows()
-            rr.extend(rows)
-            rr.extend(extra)
+        for extra in slices:
+            Gx, hx = extra.arrays()
             if soft and len(extra.labels) > 2:
                 # The look-ahead rows (not the slice's two direction rows) with one slack,
                 # heavily penalised: the turn that comes closest to having the room.
-                got_s = _solve_soft(P, q, rows, extra, solver, qp_time, soft_weight)
+                got_s = _solve_soft(P, q, rows, extra, soft_solver, qp_time, soft_weight, d_hi)
                 if got_s is not None:
                     w, sl = got_s
                     c_ = cost(w) + 0.5 * soft_weight * sl * sl
@@ -815,9 +851,12 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                         hard.labels += extra.labels[:2]
                         best = (c_, w, hard)
                 continue
-            G, h = rr.arrays()
-            w = _solve_qp(P, q, G, h, solver, qp_time)
+            G, h = np.vstack((G0, Gx)), np.concatenate((h0, hx))
+            w = _solve_qp(P, q, *_needed(G, h, d_hi), solver, qp_time)
             if w is not None and (best is None or cost(w) < best[0] - 1e-9):
+                rr = _Rows()
+                rr.extend(rows)
+                rr.extend(extra)
                 best = (cost(w), w, rr)
         return None if best is None else (best[1], best[2])
 
@@ -857,11 +896,12 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             if got is not None:
                 w, used = got
                 G, h = used.arrays()
-                act = tuple(lab for lab, r in zip(used.labels, G @ w - h, strict=True)
-                            if r > -1e-5 * (1.0 + abs(float(np.max(np.abs(h))))))
+                thr = -1e-5 * (1.0 + float(np.max(np.abs(h))))
+                act = tuple(lab for lab, r in zip(used.labels, (G @ w - h).tolist(), strict=True)
+                            if r > thr)
                 return WaypointResult(status, p + w, qp_time[0], act,
                                        n_constraints, target.copy() if target is not None
-                                       else p + w, tuple(notes))
+                                       else p + w, tuple(notes), n_near)
     else:
         notes.append("cost:no_target")
 
@@ -869,22 +909,85 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     Gb, hb = rows_b.arrays()
     act = tuple(lab for lab, r in zip(rows_b.labels, Gb @ w - hb, strict=True) if r > -1e-5)
     return WaypointResult(status, p + w, qp_time[0], act, n_constraints,
-                           target.copy() if target is not None else p + w, tuple(notes))
+                           target.copy() if target is not None else p + w, tuple(notes), n_near)
+
+
+def _turn_margins(n: Array, lo: Array, hi: Array, r_turn: float) -> Array:
+    """Room a turn of radius ``r_turn`` needs to stay outside a line of outward normal ``n``,
+    for each heading interval ``[lo_j, hi_j]``.
+
+    From heading ``beta`` at angle asin(a) to the line (``a = -n . u(beta)``, the approach), a
+    turn away penetrates ``r_turn (1 - cos)`` towards it; take the worst heading in the interval.
+    """
+    toward = geo.heading_of(-n)
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    wr = np.fmod(toward - mid + math.pi, 2.0 * math.pi)  # geo.wrap_pi, in arrays
+    off = np.abs(np.where(wr <= 0.0, wr + 2.0 * math.pi, wr) - math.pi)
+    a = np.where(off <= half, 1.0, np.cos(np.minimum(off - half, math.pi)))
+    room = r_turn * (1.0 - np.sqrt(np.maximum(0.0, 1.0 - a * a)))
+    return np.asarray(np.where(a <= 0.0, 0.0, room), dtype=float)
+
+
+def _slice_rows(theta: float, psi: float, k: int, r_turn: float,
+                obs_edges: Sequence[tuple[Array, float, str, float]],
+                e_edges: Sequence[tuple[Array, float, str]]) -> list[_Rows]:
+    """The look-ahead rows of each of the ``k`` direction slices of ``[theta - psi, theta +
+    psi]``: the slice's two direction rows, then every edge ``n . w >= c`` pushed out by the
+    turn room from the slice's worst heading (``scale`` times it for an obstacle edge, whose
+    ``scale`` counts its closing speed), when that room is positive."""
+    j = np.arange(k)
+    los = theta - psi + 2.0 * psi * j / k
+    his = theta - psi + 2.0 * psi * (j + 1) / k
+    edges = [*obs_edges, *((n, c, f"look:{lab}", 1.0) for n, c, lab in e_edges)]
+    rooms = [scale * _turn_margins(n, los, his, r_turn) for n, _, _, scale in edges]
+    out = []
+    for i in range(k):
+        extra = _Rows()
+        ul, uh = geo.unit(float(his[i])), geo.unit(float(los[i]))
+        extra.add(np.array([-ul[1], ul[0]]), 0.0, f"look:slice{i}+")
+        extra.add(-np.array([-uh[1], uh[0]]), 0.0, f"look:slice{i}-")
+        for (n, c, lab, _), room in zip(edges, rooms, strict=True):
+            m = float(room[i])
+            if m > 0.0:
+                extra.add(-n, -(c + m), lab)
+        out.append(extra)
+    return out
+
+
+def _needed_mask(G: Array, h: Array, r_b: float) -> NDArray[np.bool_]:
+    """Rows of ``G w <= h`` that can bind somewhere in B (``|w| <= r_b``, B's outer radius).
+
+    A row with ``|g| r_b <= h`` holds at every point of B (``g . w <= |g| |w|``), and B's rows
+    are in every QP of the step, so dropping it changes no solution: far hazards and their
+    look-ahead rows cost nothing.
+    """
+    return np.asarray(~((h >= 0.0) & (np.hypot(G[:, 0], G[:, 1]) * r_b <= h)))
+
+
+def _needed(G: Array, h: Array, r_b: float) -> tuple[Array, Array]:
+    """``(G, h)`` without the rows that hold everywhere in B (:func:`_needed_mask`)."""
+    keep = _needed_mask(G, h, r_b)
+    return (G, h) if bool(keep.all()) else (G[keep], h[keep])
 
 
 def _solve_soft(P: Array, q: Array, rows: _Rows, soft: _Rows, solver: QPSolver,
-                clock: list[float], weight: float) -> tuple[Array, float] | None:
+                clock: list[float], weight: float, r_b: float) -> tuple[Array, float] | None:
     """``min 1/2 w'Pw + q'w + 1/2 weight s^2`` with ``rows`` hard, the first two rows of ``soft``
-    hard (a slice's direction limits) and the rest ``<= h + s``, ``s >= 0``. Returns (w, s)."""
-    G, h = rows.arrays()
+    hard (a slice's direction limits) and the rest ``<= h + s``, ``s >= 0``. Returns (w, s).
+
+    Three unknowns: ``solver`` must be a general back end (not ``exact2d``). Rows that hold
+    everywhere in B (radius ``r_b``) are left out (:func:`_needed_mask`): with ``s >= 0`` a soft
+    one holds too."""
+    G, h = _needed(*rows.arrays(), r_b)
     Gs, hs = soft.arrays()
+    Gl, hl = _needed(Gs[2:], hs[2:], r_b)
     G3 = np.vstack([
         np.column_stack((G, np.zeros(G.shape[0]))),
         np.column_stack((Gs[:2], np.zeros(2))),
-        np.column_stack((Gs[2:], -np.ones(Gs.shape[0] - 2))),
+        np.column_stack((Gl, -np.ones(Gl.shape[0]))),
         np.array([[0.0, 0.0, -1.0]]),
     ])
-    h3 = np.concatenate((h, hs[:2], hs[2:], [0.0]))
+    h3 = np.concatenate((h, hs[:2], hl, [0.0]))
     P3 = np.zeros((3, 3))
     P3[:2, :2] = P
     P3[2, 2] = weight
@@ -898,20 +1001,28 @@ def _solve_soft(P: Array, q: Array, rows: _Rows, soft: _Rows, solver: QPSolver,
 def _max_turn_in(rows_b: _Rows, rows_z: _Rows, theta: float, psi: float, n: int = 16) -> float:
     """Largest turn ``phi <= psi`` (both sides: the smaller) for which the ray at
     ``theta +- phi`` from the previous point meets ``B`` and ``Z`` together (0 if only straight
-    ahead does, ``psi`` if ``Z`` does not limit the turn)."""
+    ahead does, ``psi`` if ``Z`` does not limit the turn).
+
+    :func:`_ray_interval` for the ``2 (n + 1)`` rays at once (the same tests, in arrays)."""
     rr = _Rows()
     rr.extend(rows_b)
     rr.extend(rows_z)
     G, h = rr.arrays()
+    phis = np.linspace(psi, 0.0, n + 1)
+    ang = theta + np.concatenate((phis, -phis))
+    U = np.column_stack((np.cos(ang), np.sin(ang)))
+    GU = U @ G.T  # (2 (n + 1), m): row k's g . u
+    pos, neg = GU > 1e-12, GU < -1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = h[None, :] / GU
+    t_hi = np.where(pos, ratio, np.inf).min(axis=1, initial=np.inf)
+    t_lo = np.maximum(np.where(neg, ratio, -np.inf).max(axis=1, initial=-np.inf), 0.0)
+    blocked = np.any(~pos & ~neg & (h[None, :] < -1e-9), axis=1)
+    ok = (~blocked & np.isfinite(t_hi) & ~(t_lo > t_hi + 1e-9)).reshape(2, n + 1)
     best = psi
-    for sgn in (1.0, -1.0):
-        got = 0.0
-        for phi in np.linspace(psi, 0.0, n + 1):
-            iv = _ray_interval(G, h, geo.unit(theta + sgn * float(phi)))
-            if iv is not None:
-                got = float(phi)
-                break
-        best = min(best, got)
+    for side in ok:
+        hit = np.flatnonzero(side)
+        best = min(best, float(phis[hit[0]]) if hit.size else 0.0)
     return best
 
 
@@ -985,9 +1096,9 @@ def _fallback(
         out = np.full(points.shape[0], np.inf)
         hd = np.arctan2(points[:, 1], points[:, 0])
         for hz in obs:
-            n, c = geo.avoidance_halfplane(hz.centre, hz.radius, hz.edges, np.zeros(2))
+            n, c = _obstacle_edge(hz)
             scale = 1.0 + min(max(float(n @ hz.step) / max(d_ref, 1e-9), 0.0), 1.0)
-            m = np.array([scale * _turn_margin(n, float(a), float(a), r_turn) for a in hd])
+            m = scale * _turn_margins(n, hd, hd, r_turn)
             out = np.minimum(out, points @ n - c - m)
         return out
     nearest = min(hazards, key=lambda hz: float(np.hypot(*hz.centre)) - hz.radius)

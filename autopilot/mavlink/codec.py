@@ -12,6 +12,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from autopilot.mavlink import hil_wire
+from autopilot.mavlink.signing import Signing
 from autopilot.msg import ActuatorControls, GpsFix, ImuSample, TruthState
 from autopilot.msg.actuators import CH_AILERON, CH_ELEVATOR, CH_RUDDER, CH_THROTTLE
 
@@ -36,7 +38,7 @@ class LinkStats:
 
 
 def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))  # map: no generator frame per value (hot path)
 
 
 class MavlinkCodec:
@@ -53,8 +55,18 @@ class MavlinkCodec:
         # (a superset of common) because the standard-modes messages live only there.
         self._tx = dialect.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._rx = dialect.MAVLink(None)
+        self._dialect = dialect
+        self._scratch: Any = None  # a decoder for repack, made on first use
         self._buf = bytearray()
         self.stats = LinkStats()
+        self.signing: Signing | None = None
+        """When set (:meth:`attach_signing`), frames are signed out and checked in."""
+
+    def attach_signing(self, signing: Signing, link_id: int = 0) -> None:
+        """Sign outgoing frames with ``link_id`` and drop incoming frames that ``signing``
+        rejects (counted in ``signing.stats``, not as bad frames: they are well formed)."""
+        self.signing = signing
+        self._tx.signing.link_id = link_id
 
     @property
     def mav(self) -> Any:
@@ -64,17 +76,28 @@ class MavlinkCodec:
     def pack(self, msg: Any) -> bytes:
         """Frame a pymavlink message built with :attr:`mav`, advancing this end's sequence
         number as pymavlink's own ``send`` does (GCSs compute link loss from seq gaps)."""
+        if self.signing is not None:
+            self.signing.prepare(self._tx)
         data = bytes(msg.pack(self._tx))
         self._tx.seq = (self._tx.seq + 1) % 256
         return data
 
+    def repack(self, frame: bytes) -> bytes:
+        """Frame again a frame this end packed earlier: a new sequence number and, with
+        signing, a new timestamp, so that frames leave in the order both rise (a signing peer
+        rejects an older timestamp on a stream as a replay)."""
+        if self._scratch is None:
+            self._scratch = self._dialect.MAVLink(None)
+        return self.pack(self._scratch.decode(bytearray(frame)))
+
     # -- encoding -------------------------------------------------------------------------
     def encode(self, msg: Decoded) -> bytes:
-        """Frame one message."""
-        mav = self._tx
+        """Frame one message (pre-built struct framing, byte for byte pymavlink's, unless the
+        link is signed: see :mod:`autopilot.mavlink.hil_wire`)."""
+        args: tuple
         if isinstance(msg, ImuSample):
             a, g, m = msg.accel_body_m_s2, msg.gyro_body_rad_s, msg.mag_body_gauss
-            out = mav.hil_sensor_encode(
+            spec, args = hil_wire.HIL_SENSOR, (
                 msg.time_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
                 msg.abs_pressure_hpa, msg.diff_pressure_hpa, msg.pressure_alt_m,
                 msg.temperature_degc, msg.fields_updated, 0,
@@ -83,7 +106,7 @@ class MavlinkCodec:
             vn, ve, vd = msg.vel_ned_m_s
             gs = math.hypot(vn, ve)
             cog = math.degrees(math.atan2(ve, vn)) % 360.0
-            out = mav.hil_gps_encode(
+            spec, args = hil_wire.HIL_GPS, (
                 msg.time_us, msg.fix_type, round(msg.lat_deg * 1e7), round(msg.lon_deg * 1e7),
                 round(msg.alt_m * 1000), _u16(msg.eph_m * 100), _u16(msg.epv_m * 100),
                 _u16(gs * 100), round(vn * 100), round(ve * 100), round(vd * 100),
@@ -93,7 +116,7 @@ class MavlinkCodec:
             v = msg.velocity_ned_m_s
             a = msg.accel_body_m_s2
             r = msg.rates_body_rad_s
-            out = mav.hil_state_quaternion_encode(
+            spec, args = hil_wire.HIL_STATE_QUATERNION, (
                 msg.time_us, list(msg.attitude_q), r[0], r[1], r[2],
                 round(msg.lat_deg * 1e7), round(msg.lon_deg * 1e7), round(msg.alt_m * 1000),
                 round(v[0] * 100), round(v[1] * 100), round(v[2] * 100),
@@ -108,12 +131,17 @@ class MavlinkCodec:
             controls[CH_RUDDER] = msg.rudder
             controls[CH_THROTTLE] = msg.throttle
             mode = MAV_MODE_FLAG_SAFETY_ARMED if msg.armed else 0
-            out = mav.hil_actuator_controls_encode(
+            spec, args = hil_wire.HIL_ACTUATOR_CONTROLS, (
                 msg.time_us, controls, mode, HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
             )
         else:  # pragma: no cover - the type union is closed
             raise TypeError(f"cannot encode {type(msg).__name__}")
-        return self.pack(out)
+        mav = self._tx
+        if self.signing is not None:
+            return self.pack(getattr(mav, spec.name.lower() + "_encode")(*args))
+        data = hil_wire.frame(spec, mav.seq, mav.srcSystem, mav.srcComponent, args)
+        mav.seq = (mav.seq + 1) % 256
+        return data
 
     def heartbeat(self, mav_type: int, autopilot: int) -> bytes:
         """A HEARTBEAT frame (the HIL link sends one per second of simulated time, as PX4 does)."""
@@ -123,7 +151,7 @@ class MavlinkCodec:
     def decode(self, data: bytes) -> list[Decoded]:
         """Parse bytes (any split across calls) into messages; count and skip what is bad."""
         out: list[Decoded] = []
-        for f in self.frames(data):
+        for f in self.frames(data, hil=True):
             kind = f.get_type()
             self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
             msg = self._convert(kind, f)
@@ -133,8 +161,11 @@ class MavlinkCodec:
             out.append(msg)
         return out
 
-    def frames(self, data: bytes) -> list[Any]:
+    def frames(self, data: bytes, hil: bool = False) -> list[Any]:
         """Split bytes into verified pymavlink messages (adapter-internal).
+
+        ``hil``: parse unsigned HIL frames with :mod:`autopilot.mavlink.hil_wire` (objects with
+        the same field attributes and ``get_type``, not pymavlink messages), for :meth:`decode`.
 
         Unlike pymavlink's own parser, a frame that fails its CRC costs only its first byte: the
         scan restarts one byte later, so a valid frame that follows garbage (whose stray 0xFD
@@ -146,8 +177,8 @@ class MavlinkCodec:
         while True:
             start = _find_magic(buf)
             if start < 0:
-                if buf:
-                    self.stats.bad_frames += 1 if len(buf) > 1 else 0
+                if buf:  # no start byte in it: all noise, even a single byte (fuzzing found
+                    self.stats.bad_frames += 1  # one-byte reads of noise went uncounted)
                 buf.clear()
                 break
             if start:
@@ -161,6 +192,16 @@ class MavlinkCodec:
                 need = 8 + buf[1]
             if len(buf) < need:
                 break
+            if hil and self.signing is None:
+                f = hil_wire.parse(buf)
+                if f is hil_wire.BAD:
+                    self.stats.bad_frames += 1
+                    del buf[:1]
+                    continue
+                if f is not None:
+                    del buf[:need]
+                    out.append(f)
+                    continue
             try:
                 msg = self._rx.decode(buf[:need])
             except Exception:  # noqa: BLE001 - pymavlink raises assorted errors on garbage
@@ -173,6 +214,8 @@ class MavlinkCodec:
                 del buf[:1]
                 continue
             del buf[:need]
+            if self.signing is not None and not self.signing.accept(msg):
+                continue
             out.append(msg)
         return out
 
@@ -234,6 +277,12 @@ class MavlinkCodec:
                 fields_updated=int(f.fields_updated),
             )
         if kind == "HIL_GPS":
+            if not (-900_000_000 <= f.lat <= 900_000_000 and -1_800_000_000 <= f.lon
+                    <= 1_800_000_000):
+                # Off the globe: the estimator would carry it into every position it reports
+                # (fuzzing found lat -214 deg overflowing GLOBAL_POSITION_INT).
+                self.stats.bad_values += 1
+                return None
             return GpsFix(
                 time_us=int(f.time_usec),
                 lat_deg=f.lat * 1e-7,

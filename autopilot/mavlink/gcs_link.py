@@ -32,6 +32,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import development as mav
 
 from autopilot.mavlink.codec import MavlinkCodec
+from autopilot.mavlink.signing import Signing
 
 Addr = tuple[str, int]
 
@@ -340,13 +341,17 @@ class GcsLink:
         autopilot's GCS-loss failsafe (FS_GCS_T, FS_GCS_ACT) arms once it has heard one.
     peers
         Aircraft addresses to talk to before they are heard (rarely needed).
+    signing
+        MAVLink 2 signing (autopilot/mavlink/signing.py) with the aircraft's key: our frames
+        are signed, theirs must verify. None: unsigned (a signing aircraft then answers only
+        read-only requests, see docs/mavlink.md).
 
     Call :meth:`start` (or use as a context manager) to run the receiving thread.
     """
 
     def __init__(self, bind: Addr = ("0.0.0.0", 14550), *, sysid: int = GCS_SYSID,
                  compid: int = GCS_COMPID, timeout_s: float = 1.0, retries: int = 3,
-                 heartbeat_hz: float = 0.0) -> None:
+                 heartbeat_hz: float = 0.0, signing: Signing | None = None) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind(bind)
@@ -361,6 +366,9 @@ class GcsLink:
         self.retries = retries
         self.heartbeat_hz = heartbeat_hz
         self._codec = MavlinkCodec(sysid, compid, mav)
+        if signing is not None:
+            # One key for every aircraft this GCS commands; frames it cannot verify are dropped.
+            self._codec.attach_signing(signing)
         self._tx_lock = threading.Lock()
         self._cond = threading.Condition()
         self._aircraft: dict[int, AircraftState] = {}

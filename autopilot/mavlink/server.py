@@ -38,10 +38,12 @@ from autopilot.commander import (
     Mode,
     Result,
 )
-from autopilot.errors import ParamError
+from autopilot.errors import ParamError, SigningError
 from autopilot.geo import GeoOrigin
+from autopilot.mavlink import ftp
 from autopilot.mavlink.codec import MavlinkCodec
 from autopilot.mavlink.missions import FENCE, MISSION, RALLY, MissionProtocol
+from autopilot.mavlink.signing import Signing
 from autopilot.msg.commands import ManualInput, MissionItem, Reposition, Setpoint, Takeoff
 from autopilot.msg.sensors import GpsFix
 from autopilot.params import Param, ParamStore
@@ -73,7 +75,7 @@ SENSORS_PRESENT = (
     | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
     | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE | mavlink.MAV_SYS_STATUS_SENSOR_GPS
     | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
-    | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    | mavlink.MAV_SYS_STATUS_PREARM_CHECK | mavlink.MAV_SYS_STATUS_GEOFENCE
 )
 _ESTIMATE_BITS = (
     mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -226,6 +228,20 @@ def _f(v: float, default: float = float("nan")) -> float:
     return v if math.isfinite(v) else default
 
 
+PX4_AUTO_SUB_MODES: dict[int, dict[int, Mode]] = {
+    4: {2: Mode.TAKEOFF, 3: Mode.LOITER, 4: Mode.AUTO, 5: Mode.RTL},
+}
+"""DO_SET_MODE param2 = PX4 main mode AUTO (4), param3 = its sub mode -> our mode.
+
+MAVSDK sets modes this way for every autopilot that is not ArduPilot (``make_command_px4_mode``
+in MAVSDK ``system_impl.cpp``): Action.hold() and return_to_launch() (tested in
+tests/conformance), the mission and takeoff modes likewise.
+Only AUTO with a non-zero sub mode is taken, since ArduPilot-style clients (MAVProxy) send our
+ArduPlane number in param2 with param3 = 0, and PX4's main-only modes (MANUAL 1, OFFBOARD 6,
+STABILIZED 7) are ArduPlane's CIRCLE, FBWB and CRUISE numbers, which we refuse.
+"""
+
+
 def _i(v: float, default: int = 0) -> int:
     v = float(v)
     return int(round(v)) if math.isfinite(v) and abs(v) < 2**31 else default
@@ -267,6 +283,9 @@ class MavlinkServer:
     param_path
         When set, parameters are loaded from it at start (if it exists) and saved after each
         accepted PARAM_SET.
+    signing
+        MAVLink 2 signing (autopilot/mavlink/signing.py), shared by every link; each link
+        signs with its index as link id. None: no signing, and SETUP_SIGNING is refused.
     """
 
     def __init__(
@@ -277,6 +296,7 @@ class MavlinkServer:
         origin: GeoOrigin,
         links: Sequence[str] = ("gcs", "companion"),
         param_path: Path | None = None,
+        signing: Signing | None = None,
     ) -> None:
         self.sysid = instance + 1
         self.compid = COMPID_AUTOPILOT
@@ -285,6 +305,12 @@ class MavlinkServer:
         self.origin = origin
         self.links = tuple(links)
         self.codecs = {ln: MavlinkCodec(self.sysid, self.compid, mavlink) for ln in self.links}
+        self.signing = signing
+        if signing is not None:
+            for link_id, ln in enumerate(self.links):
+                self.codecs[ln].attach_signing(signing, link_id)
+        self._sign_rejected_seen = 0
+        self._last_sign_warn_us = -SETPOINT_WARN_US
         self.stats = ServerStats()
         self.param_path = param_path
         self.missions = MissionProtocol({ln: c.mav for ln, c in self.codecs.items()},
@@ -331,6 +357,8 @@ class MavlinkServer:
         frames = codec.frames(data)
         if datagram:
             frames += codec.flush_frames()
+        if self.signing is not None:
+            out += _signing_notice(self, link, now_us)
         for m in frames:
             self.stats.frames_in += 1
             kind = m.get_type()
@@ -402,12 +430,18 @@ class MavlinkServer:
                 due[mid] = t
                 if nxt is None or t < nxt:
                     nxt = t
-                if mid in built:
-                    msg = built[mid]
-                else:
-                    msg = built[mid] = self._build(mid, codec.mav, now_us)
-                if msg is not None:
-                    out.append((ln, codec.pack(msg)))
+                try:
+                    if mid in built:
+                        msg = built[mid]
+                    else:
+                        msg = built[mid] = self._build(mid, codec.mav, now_us)
+                    if msg is not None:
+                        out.append((ln, codec.pack(msg)))
+                except Exception as exc:  # noqa: BLE001 - a value out of a field's range
+                    # must not stop the autopilot (a bug: the tests require 0; fuzzing found one)
+                    self.stats.handler_errors += 1
+                    self.stats.last_error = f"stream {mid}: {type(exc).__name__}: {exc}"
+                    built[mid] = None
             self._next_due[ln] = nxt
         for ln, msg in self.missions.poll(now_us):
             out.append((ln, self.codecs[ln].pack(msg)))
@@ -453,6 +487,8 @@ class MavlinkServer:
         where the target was heard."""
         if tsys == self.sysid and tcomp == self.compid:
             return []
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:
+            return []  # it carries a secret key: never forwarded to another link
         if tsys == 0:
             dest = [ln for ln in self.links if ln != link]
         elif tcomp == 0:
@@ -497,7 +533,9 @@ class MavlinkServer:
 
     # -- heartbeat / time -------------------------------------------------------------------
     def _on_heartbeat(self, link: str, m: Any, now_us: int) -> list[Out]:
-        if m.type == mavlink.MAV_TYPE_GCS:
+        # With signing on, an unsigned (read-only) GCS's heartbeat must not hold off the
+        # GCS-loss failsafe: anyone could send one.
+        if m.type == mavlink.MAV_TYPE_GCS and (self.signing is None or self.signing.trusted(m)):
             self.commander.gcs_heartbeat(now_us)
         return []
 
@@ -582,7 +620,11 @@ class MavlinkServer:
         ack = mav.command_ack_encode(c.command, result, 0, 0, m.get_srcSystem(),
                                      m.get_srcComponent())
         # The ACK first, then what the command produced (REQUEST_MESSAGE's message), as PX4.
-        return [self._send(link, ack), *extra]
+        # The handler framed those before the ACK: frame them again after it, so sequence
+        # numbers and signing timestamps rise in sending order (or a signing peer drops them
+        # as replays).
+        first = self._send(link, ack)
+        return [first, *((ln, self.codecs[ln].repack(b)) for ln, b in extra)]
 
     def _result(self, link: str, r: Result, denied: int = mavlink.MAV_RESULT_DENIED
                 ) -> tuple[int, list[Out]]:
@@ -604,8 +646,10 @@ class MavlinkServer:
             return mavlink.MAV_RESULT_DENIED, self._text_to(
                 link, mavlink.MAV_SEVERITY_WARNING,
                 "DO_SET_MODE: only custom modes (base_mode flag 1) are supported")
-        return self._result(link, self.commander.request_mode(_i(c.params[1], -1), now_us,
-                                                              link))
+        custom = _i(c.params[1], -1)
+        px4 = PX4_AUTO_SUB_MODES.get(custom, {}).get(_i(c.params[2]))
+        return self._result(link, self.commander.request_mode(
+            custom if px4 is None else px4, now_us, link))
 
     def _cmd_set_standard_mode(self, link: str, c: _Cmd, now_us: int) -> tuple[int, list[Out]]:
         std = _i(c.params[0], -1)
@@ -785,16 +829,21 @@ class MavlinkServer:
         return self._text_to(link, mavlink.MAV_SEVERITY_WARNING, reason)
 
     def _on_sp_local(self, link: str, m: Any, now_us: int) -> list[Out]:
-        # The sender's time_boot_ms keys the companion lockstep (the process waits for the
-        # setpoint that answers the state it sent), whatever the setpoint's fate.
-        self.setpoint_boot_ms[link] = int(m.time_boot_ms)
         if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
             return self._reject(link, now_us, f"setpoint rejected: frame {m.coordinate_frame} "
                                               "unsupported (use LOCAL_NED)")
         sp = Setpoint.from_type_mask(now_us, int(m.type_mask), (m.x, m.y, m.z),
                                      (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz), m.yaw,
                                      m.yaw_rate)
-        return self._submit(link, sp, now_us)
+        r = self.commander.submit_setpoint(sp, now_us)
+        if not r.ok:
+            return self._reject(link, now_us, r.reason)
+        # The sender's time_boot_ms keys the companion lockstep (the process waits for the
+        # setpoint that answers the state it sent). Only an accepted setpoint answers: a
+        # rejected one (a NaN storm stamped with the companion's identity) must not release
+        # the autopilot before the real companion has answered.
+        self.setpoint_boot_ms[link] = int(m.time_boot_ms)
+        return []
 
     def _on_sp_global(self, link: str, m: Any, now_us: int) -> list[Out]:
         frame = m.coordinate_frame
@@ -892,10 +941,17 @@ class MavlinkServer:
                     health |= mavlink.MAV_SYS_STATUS_SENSOR_GPS
             if not cmd.prearm_failure():
                 health |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+            # The geofence as ArduPilot reports it: present, enabled by GF_ENABLE, unhealthy
+            # while breached (MAVProxy's fence module reads these bits).
+            enabled = SENSORS_PRESENT
+            if not self.params.get("GF_ENABLE"):
+                enabled &= ~mavlink.MAV_SYS_STATUS_GEOFENCE
+            if not cmd.fence_breached:
+                health |= mavlink.MAV_SYS_STATUS_GEOFENCE
             b = self.battery
             mv = round(sum(b.cell_voltages()) * 1000)
             return mav.sys_status_encode(
-                SENSORS_PRESENT, SENSORS_PRESENT, health, 0, min(mv, 65535),
+                SENSORS_PRESENT, enabled, health, 0, min(mv, 65535),
                 round(b.current_a * 100), round(b.remaining * 100), 0,
                 sum(c.stats.bad_frames for c in self.codecs.values()) & 0xFFFF, 0, 0, 0, 0)
         if mid == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
@@ -908,7 +964,7 @@ class MavlinkServer:
             ext = (cells[10:] + [0] * 4)[:4]
             return mav.battery_status_encode(
                 0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767,
-                volts, round(b.current_a * 100), round(b.consumed_mah), -1,
+                volts, round(b.current_a * 100), min(round(b.consumed_mah), 2**31 - 1), -1,
                 round(b.remaining * 100), 0, 0, ext)
         if mid == M.MAVLINK_MSG_ID_MISSION_CURRENT:
             return mav.mission_current_encode(
@@ -919,8 +975,8 @@ class MavlinkServer:
             if h is None:
                 return None
             lat, lon, alt = self.origin.to_geodetic(*h)
-            return mav.home_position_encode(round(lat * 1e7), round(lon * 1e7),
-                                            round(alt * 1000), h[0], h[1], h[2],
+            return mav.home_position_encode(_i32(lat * 1e7), _i32(lon * 1e7),
+                                            _i32(alt * 1000), h[0], h[1], h[2],
                                             [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, now_us)
         if mid == M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
             t = self._out.target if self._out is not None else None
@@ -954,8 +1010,8 @@ class MavlinkServer:
         _, lat, lon, alt, hdg_deg = geo
         if mid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             return mav.global_position_int_encode(
-                ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
-                round((self._home_d() - d) * 1000), _i16(vn * 100), _i16(ve * 100),
+                ms, _i32(lat * 1e7), _i32(lon * 1e7), _i32(alt * 1000),
+                _i32((self._home_d() - d) * 1000), _i16(vn * 100), _i16(ve * 100),
                 _i16(vd * 100), round(hdg_deg * 100) % 36000)
         if mid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             return mav.local_position_ned_encode(ms, n, e, d, vn, ve, vd)
@@ -980,7 +1036,7 @@ class MavlinkServer:
                     _u16((math.degrees(math.atan2(ge, gn)) % 360) * 100), min(g.satellites, 255))
             fix = 3 if s.gps_ok else 1
             return mav.gps_raw_int_encode(
-                now_us, fix, round(lat * 1e7), round(lon * 1e7), round(alt * 1000), 65535,
+                now_us, fix, _i32(lat * 1e7), _i32(lon * 1e7), _i32(alt * 1000), 65535,
                 65535, _u16(math.hypot(vn, ve) * 100),
                 _u16((math.degrees(math.atan2(ve, vn)) % 360) * 100), 255)
         return None
@@ -1044,6 +1100,60 @@ def _on_request_data_stream(self: MavlinkServer, link: str, m: Any, now_us: int)
 MavlinkServer._handlers["REQUEST_DATA_STREAM"] = _on_request_data_stream
 
 
+def _on_file_transfer(self: MavlinkServer, link: str, m: Any, now_us: int) -> list[Out]:
+    """MAVLink FTP: no file system here; refuse at once so clients fall back (ftp.py)."""
+    payload = ftp.reply(m.payload)
+    if payload is None:
+        return []
+    return [self._send(link, self.codecs[link].mav.file_transfer_protocol_encode(
+        0, m.get_srcSystem(), m.get_srcComponent(), list(payload)))]
+
+
+MavlinkServer._handlers["FILE_TRANSFER_PROTOCOL"] = _on_file_transfer
+
+
+def _on_setup_signing(self: MavlinkServer, link: str, m: Any, now_us: int) -> list[Out]:
+    """SETUP_SIGNING: install (or, all zero, remove) the key, only when signing is on.
+
+    Signing on means the frame passed the signature check with the key in force, so only a
+    key holder can change the key. With signing off it is refused: anyone on the network could
+    otherwise lock the owner out for good; the first key comes from the key file.
+    """
+    if m.target_system != self.sysid:
+        return []  # a key per aircraft: never taken from a broadcast
+    sg = self.signing
+    if sg is None or not sg.enabled:
+        self.stats.bad_values += 1
+        return self._text_to(link, mavlink.MAV_SEVERITY_WARNING,
+                             "SETUP_SIGNING refused: signing is off; start with "
+                             "--signing-key FILE (aeroswarm keygen)")
+    try:
+        what = sg.install(bytes(m.secret_key), int(m.initial_timestamp))
+    except SigningError as exc:
+        self.stats.bad_values += 1
+        return self._text_to(link, mavlink.MAV_SEVERITY_ERROR, str(exc))
+    # This confirmation is signed with the new key (or not at all): the sender can check it.
+    return self._statustext_all(mavlink.MAV_SEVERITY_NOTICE, f"SETUP_SIGNING: {what}")
+
+
+def _signing_notice(self: MavlinkServer, link: str, now_us: int) -> list[Out]:
+    """A STATUSTEXT when frames were rejected by signing, at most one per second of simulated
+    time (a flood of forged frames must not flood the GCS); every one is counted."""
+    st = self.signing.stats if self.signing is not None else None
+    if st is None or st.rejected_total == self._sign_rejected_seen:
+        return []
+    if now_us - self._last_sign_warn_us < SETPOINT_WARN_US:
+        return []
+    self._sign_rejected_seen = st.rejected_total
+    self._last_sign_warn_us = now_us
+    counts = ", ".join(f"{r} {n}" for r, n in st.rejected.items() if n)
+    return self._text_to(link, mavlink.MAV_SEVERITY_WARNING,
+                         f"signing: rejected {st.last_rejection} ({counts})")
+
+
+MavlinkServer._handlers["SETUP_SIGNING"] = _on_setup_signing
+
+
 def _target_fields(t: GuidanceTarget) -> tuple[int, Vec3, Vec3, Vec3, float]:
     """POSITION_TARGET_* fields and type_mask (set bit = not used) of a guidance target."""
     mask = 0
@@ -1075,6 +1185,12 @@ def _target_fields(t: GuidanceTarget) -> tuple[int, Vec3, Vec3, Vec3, float]:
 
 def _i16(v: float) -> int:
     return max(-32768, min(32767, round(v))) if math.isfinite(v) else 0
+
+
+def _i32(v: float) -> int:
+    """Saturated to int32: an estimate diverged by absurd sensor data (fuzzing found one at
+    1e14 m) must not make the telemetry raise."""
+    return max(-(2**31), min(2**31 - 1, round(v))) if math.isfinite(v) else 0
 
 
 def _u16(v: float) -> int:

@@ -63,8 +63,11 @@ class FrameDecoder:
     truncated frame at the end of one datagram is counted bad and cannot hold the next back.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, fields_of: frozenset[str] | None = None) -> None:
         self._codec = MavlinkCodec(0, 0, dialect=dialect)
+        self.fields_of = fields_of
+        """Fill :attr:`Frame.fields` only for these message names (None: all). Turning every
+        frame into a dict of plain values was most of a recorder's CPU; it reads a few."""
 
     @property
     def bad_frames(self) -> int:
@@ -74,18 +77,22 @@ class FrameDecoder:
     def datagram(self, data: bytes) -> list[Frame]:
         """All verified frames of one datagram, in order."""
         msgs = self._codec.frames(data) + self._codec.flush_frames()
-        return [_frame(m) for m in msgs]
+        only = self.fields_of
+        return [_frame(m, only is None or m.get_type() in only) for m in msgs]
 
 
-def _frame(m: Any) -> Frame:
-    d = m.to_dict()
-    d.pop("mavpackettype", None)
-    fields = {k: _plain(v) for k, v in d.items()}
+def _frame(m: Any, with_fields: bool = True) -> Frame:
+    fields: dict[str, Any] = {}
+    if with_fields:
+        d = m.to_dict()
+        d.pop("mavpackettype", None)
+        fields = {k: _plain(v) for k, v in d.items()}
+    names = m.get_fieldnames()
     t: int | None = None
-    if "time_boot_ms" in fields:
-        t = int(fields["time_boot_ms"]) * 1000
-    elif "time_usec" in fields:
-        t = int(fields["time_usec"])
+    if "time_boot_ms" in names:
+        t = int(m.time_boot_ms) * 1000
+    elif "time_usec" in names:
+        t = int(m.time_usec)
     return Frame(
         raw=bytes(m.get_msgbuf()),
         sysid=int(m.get_srcSystem()),

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from autopilot.geo import GeoOrigin
 from autopilot.params import ParamStore
 from sim.airframe import InitialCondition
-from sim.errors import LinkTimeout
+from sim.errors import LinkTimeout, SimError
 from sim.world import PARAMS, World, WorldConfig
 
 ORIGIN = GeoOrigin(40.85, 14.27, 0.0)
@@ -87,8 +87,15 @@ class Responder:
             self.sock.close()
 
 
-def fly(n: int, base: int, duration_s: float, seed: int = 1, **kw) -> tuple[World, list[Responder]]:
-    world = make_world(n, base, seed)
+def fly(n: int, base: int, duration_s: float, seed: int = 1, params: dict | None = None,
+        **kw) -> tuple[World, list[Responder]]:
+    return serve(make_world(n, base, seed, **(params or {})), list(range(n)), base, duration_s,
+                 **kw)
+
+
+def serve(world: World, ids: list[int], base: int, duration_s: float,
+          **kw) -> tuple[World, list[Responder]]:
+    """Run ``world`` (owning aircraft ``ids``) with one responder per aircraft."""
     result: dict[str, object] = {}
 
     def run() -> None:
@@ -99,7 +106,7 @@ def fly(n: int, base: int, duration_s: float, seed: int = 1, **kw) -> tuple[Worl
 
     th = threading.Thread(target=run)
     th.start()
-    responders = [Responder(base + i, i + 1, **kw) for i in range(n)]
+    responders = [Responder(base + i, i + 1, **kw) for i in ids]
     threads = [threading.Thread(target=r.serve) for r in responders]
     for t in threads:
         t.start()
@@ -112,16 +119,18 @@ def fly(n: int, base: int, duration_s: float, seed: int = 1, **kw) -> tuple[Worl
     return world, responders
 
 
-def test_lockstep_loses_no_step(port_block):
+@pytest.mark.parametrize("hil_hz", [60, 120])
+def test_lockstep_loses_no_step(port_block, hil_hz):
     base = port_block(3)
-    world, rs = fly(3, base, 2.0)
+    world, rs = fly(3, base, 2.0, params={"SIM_HIL_HZ": hil_hz})
     rep = world.last_report
-    assert rep.steps == 240 and rep.stopped_by == "duration"
+    assert rep.steps == 240 and rep.stopped_by == "duration"  # physics steps at 120 Hz
+    n = 2 * hil_hz
     for r in rs:
-        # Every step's sensor sample arrived exactly once, in order, one dt apart.
-        assert len(r.sensor_times) == 240
-        steps = [round(t * 120 / 1e6) for t in r.sensor_times]
-        assert steps == list(range(240))
+        # Every exchange's sensor sample arrived exactly once, in order, one exchange apart.
+        assert len(r.sensor_times) == n
+        steps = [round(t * hil_hz / 1e6) for t in r.sensor_times]
+        assert steps == list(range(n))
         assert 10 <= r.gps <= 20  # GPS at 5-10 Hz over 2 s
         assert r.truth == 20  # ground truth at SIM_TRUTH_HZ = 10
     assert rep.bad_frames == [0, 0, 0] and rep.stale_replies == [0, 0, 0]
@@ -151,7 +160,8 @@ def test_missing_autopilot_is_named_after_the_timeout(port_block):
 
 def test_silent_autopilot_is_named_and_the_world_stops(port_block):
     base = port_block(2)
-    with pytest.raises(LinkTimeout, match=r"autopilot 0 .* did not answer step 10"):
+    # The 11th exchange (60 Hz) is physics step 20 (120 Hz).
+    with pytest.raises(LinkTimeout, match=r"autopilot 0 .* did not answer step 20 "):
         fly(1, base, 5.0, silent_after=11)
 
 
@@ -160,7 +170,7 @@ def test_fuzzed_stream_leaves_the_world_running_and_counted(port_block):
     world, rs = fly(2, base, 2.0, noise=True)
     rep = world.last_report
     assert rep.steps == 240 and rep.stopped_by == "duration"
-    assert all(len(r.sensor_times) == 240 for r in rs)
+    assert all(len(r.sensor_times) == 120 for r in rs)
     assert all(b > 100 for b in rep.bad_frames), rep.bad_frames
 
 
@@ -171,3 +181,70 @@ def test_port_in_use_is_a_clear_error(port_block):
         s.listen(1)
         with pytest.raises(Exception, match=rf"HIL port {base} for aircraft 0 is in use"):
             make_world(1, base)
+
+
+def test_a_world_owning_a_share_of_the_swarm_is_that_share_of_the_whole_world(port_block):
+    # Aircraft 1 and 2 of three in a world of their own (a swarm split over several worlds):
+    # same ports, same seeds, so byte for byte the same sensor streams as in one world.
+    base = port_block(3)
+    _, whole = fly(3, base, 1.0)
+    ics = [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(3)]
+    store = ParamStore(PARAMS, {"SIM_CONN_TMO_S": 10.0, "SIM_REPLY_TMO_S": 2.0})
+    truth = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    truth.bind(("127.0.0.1", 0))
+    truth.settimeout(0.5)
+    share = World(WorldConfig(ORIGIN, ics[1:], seed=1, base_port=base, params=store, ids=[1, 2],
+                              truth_udp=truth.getsockname()))
+    world, part = serve(share, [1, 2], base, 1.0)
+    assert [r.sensor_frames for r in part] == [r.sensor_frames for r in whole[1:]]
+    assert world.last_report.steps == 120
+    rx = mavlink2.MAVLink(None)
+    sysids = set()
+    with truth:
+        try:
+            while True:
+                sysids |= {m.get_srcSystem() for m in rx.parse_buffer(truth.recv(4096)) or []}
+        except TimeoutError:
+            pass
+    assert sysids == {2, 3}  # aircraft 1 and 2 keep their sysids
+
+
+def test_the_goal_world_sets_the_stop_step_of_the_others(port_block, tmp_path):
+    base = port_block(2)
+    stop_file = str(tmp_path / "stop_at.json")
+    ics = [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(2)]
+    # An exchange every physics step, so that the steps counted below are exchanges too.
+    store = ParamStore(PARAMS, {"SIM_CONN_TMO_S": 10.0, "SIM_REPLY_TMO_S": 2.0,
+                                "SIM_HIL_HZ": 120})
+    # The leader (0) starts inside the goal circle: goal at step 1, stop 0.5 s later.
+    goal = (0, 0.0, 0.0, 50.0, 0.5)
+    lead = World(WorldConfig(ORIGIN, ics[:1], seed=1, base_port=base, params=store, ids=[0],
+                             stop_at_goal=goal, stop_file=stop_file))
+    serve(lead, [0], base, 5.0)
+    rep = lead.last_report
+    assert rep.stopped_by == "goal" and rep.steps == 1 + 60
+    # The other world, which cannot see the leader, stops on that same step.
+    other = World(WorldConfig(ORIGIN, ics[1:], seed=1, base_port=base, params=store, ids=[1],
+                              stop_at_goal=goal, stop_file=stop_file))
+    serve(other, [1], base, 5.0)
+    assert other.last_report.stopped_by == "goal"
+    assert other.last_report.steps == rep.steps
+    assert other.last_report.goal_time_s == rep.goal_time_s
+
+
+def test_hil_rate_must_divide_the_physics_rate(port_block):
+    base = port_block(1)
+    with pytest.raises(SimError, match="SIM_HIL_HZ = 50 must divide SIM_RATE_HZ = 120"):
+        make_world(1, base, SIM_HIL_HZ=50)
+
+
+def test_physics_substeps_fly_as_far_as_an_exchange_every_step(port_block):
+    # 60 Hz HIL with two 120 Hz physics steps per exchange flies the same trajectory (the
+    # responder's constant answer) as 120 Hz HIL: time is not lost or doubled by sub-stepping.
+    base = port_block(1)
+    w60, _ = fly(1, base, 2.0, params={"SIM_HIL_HZ": 60})
+    w120, _ = fly(1, base, 2.0, params={"SIM_HIL_HZ": 120})
+    # The truths of the last exchange: t = 238/120 s and 239/120 s (one step, ~0.25 m apart).
+    p60, p120 = w60.truths[0].position_ned_m, w120.truths[0].position_ned_m
+    assert p120[0] > 40.0  # it flew ~2 s at ~30 m/s
+    assert abs(p60[0] - p120[0]) < 0.5 and abs(p60[2] - p120[2]) < 0.5

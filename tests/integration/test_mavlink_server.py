@@ -611,6 +611,31 @@ def test_setpoints_nan_rejected_previous_kept(sim: Sim) -> None:
     assert sim.until(sim.gcs, "STATUSTEXT", lambda m: "setpoint stream lost" in m.text)
 
 
+def test_only_accepted_setpoints_advance_the_companion_lockstep_key(sim: Sim) -> None:
+    # The autopilot process waits until setpoint_boot_ms["companion"] reaches the state it sent;
+    # a rejected frame with the companion's identity (a NaN storm) must not release that wait.
+    accel_only = IGNORE_ALL & ~(64 | 128)
+
+    def send(boot_ms: int, afx: float, frame: int = mav.MAV_FRAME_LOCAL_NED) -> None:
+        sim.comp.mav.set_position_target_local_ned_send(boot_ms, 1, 1, frame, accel_only,
+                                                        0, 0, 0, 0, 0, 0, afx, 0.0, 0, 0, 0)
+        sim.run(0.05)
+
+    send(4000, NAN)
+    assert sim.server.stats.setpoints_rejected == 1
+    assert "companion" not in sim.server.setpoint_boot_ms
+    send(5000, 1.0)
+    assert sim.server.setpoint_boot_ms["companion"] == 5000
+    send(9000, NAN)
+    send(9500, math.inf)
+    send(9800, 1.0, frame=mav.MAV_FRAME_BODY_NED)
+    assert sim.server.stats.setpoints_rejected == 4
+    assert sim.server.setpoint_boot_ms["companion"] == 5000
+    send(6000, -1.0)
+    assert sim.server.setpoint_boot_ms["companion"] == 6000
+    assert sim.cmd.setpoint is not None and sim.cmd.setpoint.accel_ned_m_s2[0] == -1.0
+
+
 def test_manual_control_and_rc_override(sim: Sim) -> None:
     sim.gcs.mav.manual_control_send(1, 200, -500, 800, 100, 0)
     sim.run(0.05)
@@ -805,3 +830,133 @@ def test_valid_frame_behind_a_stray_start_byte_in_one_datagram(tmp_path: Path) -
     out = s.handle("gcs", b"\xfd\xff\x00" + good, 0)  # the stray 0xFD announces 255 bytes
     assert len(out) == 1 and s.stats.by_type == {"PARAM_REQUEST_READ": 1}
     assert s.codecs["gcs"].stats.bad_frames >= 1
+
+
+# -- what the conformance clients needed (tests/conformance, docs/compatibility.md) --------
+def _ftp_payload(seq: int, opcode: int, session: int = 0, data: bytes = b"") -> list[int]:
+    import struct
+
+    head = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, 0)
+    return list((head + data).ljust(251, b"\0"))
+
+
+def test_ftp_is_refused_at_once_so_clients_fall_back(sim: Sim) -> None:
+    """MAVProxy's ``param fetch`` opens @PARAM/param.pck by FTP first; without an answer it
+    waits out its FTP timeout before PARAM_REQUEST_LIST."""
+    path = b"@PARAM/param.pck?withdefaults=1"
+    sim.gcs.mav.file_transfer_protocol_send(0, 1, 1, _ftp_payload(41, 4, 3, path))  # OpenFileRO
+    r = sim.until(sim.gcs, "FILE_TRANSFER_PROTOCOL")
+    assert (r.target_network, r.target_system, r.target_component) == (0, 255, 190)
+    p = bytes(r.payload)
+    seq, session, opcode, size, req_opcode = p[0] | p[1] << 8, p[2], p[3], p[4], p[5]
+    assert (seq, session, opcode, size, req_opcode) == (42, 3, 129, 1, 4)  # NAK, 1 data byte
+    assert p[12] == 10  # ERR_FileNotFound
+    # ResetSessions is acknowledged (there is nothing to reset); a read without a session is
+    # refused with InvalidSession; an opcode that does not exist with UnknownCommand.
+    for opcode_in, want in ((2, (128, 0, None)), (5, (129, 1, 4)), (77, (129, 1, 7))):
+        sim.gcs.mav.file_transfer_protocol_send(0, 1, 1, _ftp_payload(65535, opcode_in))
+        p = bytes(sim.until(sim.gcs, "FILE_TRANSFER_PROTOCOL").payload)
+        assert p[0] | p[1] << 8 == 0  # seq wraps
+        assert (p[3], p[4]) == want[:2] and p[5] == opcode_in
+        if want[2] is not None:
+            assert p[12] == want[2]
+    # Replies (ACK/NAK) and FTP for another system get no answer.
+    sim.gcs.mav.file_transfer_protocol_send(0, 1, 1, _ftp_payload(1, 129))
+    sim.gcs.mav.file_transfer_protocol_send(0, 7, 1, _ftp_payload(1, 4))
+    sim.run(0.3)
+    assert sim.gcs.all("FILE_TRANSFER_PROTOCOL") == []
+
+
+def test_sys_status_reports_the_geofence(sim: Sim) -> None:
+    """MAVProxy's fence module announces "fence breach" when the GEOFENCE bit is not healthy."""
+    bit = mav.MAV_SYS_STATUS_GEOFENCE
+    sim.gcs.all("SYS_STATUS")
+    st = sim.until(sim.gcs, "SYS_STATUS")
+    assert st.onboard_control_sensors_present & bit
+    assert st.onboard_control_sensors_enabled & bit and st.onboard_control_sensors_health & bit
+    # Armed and 300 m above a 100 m ceiling: breached, so RTL and the bit goes unhealthy.
+    sim.params.set("GF_ALT_MAX", 100.0)
+    sim.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    sim.state = est(pos=(0.0, 0.0, -300.0), vel=(25.0, 0.0, 0.0))
+    st = sim.until(sim.gcs, "SYS_STATUS", lambda m: not m.onboard_control_sensors_health & bit)
+    assert st.onboard_control_sensors_present & bit and st.onboard_control_sensors_enabled & bit
+    assert sim.cmd.mode == Mode.RTL
+    sim.params.set("GF_ENABLE", 0)
+    st = sim.until(sim.gcs, "SYS_STATUS", lambda m: not m.onboard_control_sensors_enabled & bit)
+    assert st.onboard_control_sensors_present & bit
+
+
+def test_request_message_variants_field_by_field(sim: Sim) -> None:
+    """REQUEST_MESSAGE (512) and its deprecated forms: ACK first, then the message."""
+    ack = sim.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_CURRENT_MODE)
+    assert (ack.result, ack.target_system, ack.target_component) == (0, 255, 190)
+    cur = sim.until(sim.gcs, "CURRENT_MODE")
+    assert (cur.standard_mode, cur.custom_mode, cur.intended_custom_mode) == (0, 0, 0)
+    ack = sim.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_MESSAGE_INTERVAL,
+                      mav.MAVLINK_MSG_ID_VFR_HUD)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    mi = sim.until(sim.gcs, "MESSAGE_INTERVAL")
+    assert (mi.message_id, mi.interval_us) == (mav.MAVLINK_MSG_ID_VFR_HUD, 250_000)
+    sim.gcs.all("VFR_HUD")
+    ack = sim.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_VFR_HUD)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    v = sim.until(sim.gcs, "VFR_HUD")
+    assert v.airspeed == pytest.approx(24.0) and v.alt == pytest.approx(ORIGIN.alt_m)
+    ack = sim.command(mav.MAV_CMD_GET_HOME_POSITION)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    h = sim.until(sim.gcs, "HOME_POSITION")
+    assert (h.latitude, h.longitude, h.altitude) == (round(ORIGIN.lat_deg * 1e7),
+                                                     round(ORIGIN.lon_deg * 1e7), 488000)
+    assert (h.x, h.y, h.z) == (0.0, 0.0, 0.0) and list(h.q) == [1.0, 0.0, 0.0, 0.0]
+    # What QGC asks for and we do not have: refused, so it falls back at once.
+    for mid in (395, 300):  # COMPONENT_INFORMATION, PROTOCOL_VERSION (not in this dialect)
+        assert sim.command(mav.MAV_CMD_REQUEST_MESSAGE, mid).result == \
+            mav.MAV_RESULT_UNSUPPORTED, mid
+
+
+def test_do_set_mission_current_and_upload_refusals(sim: Sim) -> None:
+    assert upload(sim, 0) == mav.MAV_MISSION_ACCEPTED
+    ack = sim.command(mav.MAV_CMD_DO_SET_MISSION_CURRENT, 2)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    mc = sim.until(sim.gcs, "MISSION_CURRENT", lambda m: m.seq == 2)
+    assert mc.total == 3 and mc.mission_state == cm.MISSION_STATE_PAUSED
+    assert sim.command(mav.MAV_CMD_DO_SET_MISSION_CURRENT, 3).result == mav.MAV_RESULT_DENIED
+    # A body frame is not a mission frame; more than 1000 items do not fit.
+    sim.gcs.mav.mission_count_send(1, 1, 1, 0)
+    sim.until(sim.gcs, "MISSION_REQUEST_INT")
+    sim.gcs.mav.mission_item_int_send(1, 1, 0, mav.MAV_FRAME_BODY_NED, 16, 0, 1, 0, 0, 0, 0,
+                                      0, 0, 50.0, 0)
+    ack = sim.until(sim.gcs, "MISSION_ACK")
+    assert (ack.type, ack.mission_type, ack.target_system) == (
+        mav.MAV_MISSION_UNSUPPORTED_FRAME, 0, 255)
+    sim.gcs.mav.mission_count_send(1, 1, 1001, 0)
+    assert sim.until(sim.gcs, "MISSION_ACK").type == mav.MAV_MISSION_NO_SPACE
+    assert len(sim.cmd.mission) == 3  # the mission in force is untouched
+    # The deprecated float MISSION_ITEM is accepted and served back as MISSION_ITEM_INT.
+    lat, lon = ORIGIN.lat_deg + 0.01, ORIGIN.lon_deg
+    sim.gcs.mav.mission_count_send(1, 1, 1, 0)
+    sim.until(sim.gcs, "MISSION_REQUEST_INT")
+    sim.gcs.mav.mission_item_send(1, 1, 0, 6, 16, 0, 1, 0, 30.0, 0, 0, lat, lon, 80.0, 0)
+    assert sim.until(sim.gcs, "MISSION_ACK").type == mav.MAV_MISSION_ACCEPTED
+    sim.gcs.mav.mission_request_int_send(1, 1, 0, 0)
+    it = sim.until(sim.gcs, "MISSION_ITEM_INT")
+    assert (it.frame, it.command, it.param2, it.z) == (6, 16, 30.0, 80.0)
+    assert abs(it.x - lat * 1e7) <= 10 and abs(it.y - lon * 1e7) <= 10  # float32 degrees
+
+
+def test_do_set_mode_in_px4_layout_as_mavsdk_sends_it(sim: Sim) -> None:
+    """MAVSDK's Action.hold()/return_to_launch() for a non-ArduPilot autopilot: DO_SET_MODE
+    with param2 = PX4 main mode AUTO (4), param3 = sub mode."""
+    base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    for sub, mode in ((3, Mode.LOITER), (5, Mode.RTL)):
+        assert sim.command(mav.MAV_CMD_DO_SET_MODE, base, 4, sub).result == 0, sub
+        assert sim.cmd.mode == mode
+        hb = sim.until(sim.gcs, "HEARTBEAT", lambda m, c=int(mode): m.custom_mode == c)
+        assert mavutil.mode_string_v10(hb) == mode.name  # still reported in ArduPlane numbers
+    assert sim.command(mav.MAV_CMD_DO_SET_MODE, base, 4, 4).result == mav.MAV_RESULT_DENIED
+    # ArduPlane numbers with param3 = 0 keep their meaning: 1 is CIRCLE (refused), not PX4's
+    # MANUAL; 4 alone is TRAINING (refused), not an AUTO mode.
+    for custom in (1, 4, 6, 7):
+        assert sim.command(mav.MAV_CMD_DO_SET_MODE, base, custom, 0).result == \
+            mav.MAV_RESULT_DENIED, custom
+    assert sim.cmd.mode == Mode.RTL

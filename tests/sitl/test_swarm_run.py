@@ -71,3 +71,25 @@ def test_same_scenario_and_seed_give_the_same_summary(short_run, tmp_path):
     a = {k: v for k, v in short_run.summary.items() if k not in WALL_CLOCK_KEYS}
     b = {k: v for k, v in again.summary.items() if k not in WALL_CLOCK_KEYS}
     assert a == b
+
+
+def test_two_worlds_fly_the_same_run_as_one(short_run, tmp_path):
+    # The leader alone in world0, the followers in world1: world1 must keep in step through the
+    # companions and stop on the step the goal's world publishes.
+    two = Launcher(SHORT, tmp_path, ports=Ports(offset=1000, gcs=26552), progress=False,
+                   worlds=2).run()
+    a = {k: v for k, v in short_run.summary.items() if k not in WALL_CLOCK_KEYS}
+    b = {k: v for k, v in two.summary.items() if k not in WALL_CLOCK_KEYS}
+    assert a == b
+    assert all(rc == 0 for rc in two.returncodes.values()), two.returncodes
+    one, worlds = short_run.world_report, two.world_report["worlds"]
+    assert [w["aircraft"] for w in worlds] == [[0], [1, 2]]
+    assert all(w["stopped_by"] == "goal" for w in worlds)
+    assert [w["steps"] for w in worlds] == [one["steps"]] * 2
+    assert worlds[1]["goal_time_s"] == one["goal_time_s"]
+    # The clocks stayed together all along: neither world reached simulated second k before
+    # the other had reached k - 2 (two outer steps, DMPC_TAU = 1 s).
+    w0, w1 = worlds[0]["wall_at_s"], worlds[1]["wall_at_s"]
+    assert len(w0) == len(w1) > 100
+    for k in range(2, len(w0)):
+        assert w0[k] >= w1[k - 2] and w1[k] >= w0[k - 2], k

@@ -130,8 +130,10 @@ def test_params_are_valid_and_unique() -> None:
     names = [p.name for p in PARAMS]
     assert len(set(names)) == len(names) and all(len(n) <= 16 for n in names)
     cfg = WaypointConfig.from_params({}, tau_s=2.0, tube_extent_m=3.0)
-    assert cfg.d_max == 92.0 and cfg.delta_m == 8.0 and cfg.solver == "daqp"
+    # The default waypoint solver is the exact planar one (4); 0-3 are DMPC_SOLVER's back ends.
+    assert cfg.d_max == 92.0 and cfg.delta_m == 8.0 and cfg.solver == "exact2d"
     assert WaypointConfig.from_params({"DMPC_WP_SOLVER": 3}, 1.0, 0.0).solver == "qpsolvers:proxqp"
+    assert WaypointConfig.from_params({"DMPC_WP_SOLVER": 0}, 1.0, 0.0).solver == "daqp"
     with pytest.raises(ValueError):
         WaypointConfig.from_params({"DMPC_GAMMA": 10.0}, tau_s=1.0, tube_extent_m=0.0)
 

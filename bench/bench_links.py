@@ -1,0 +1,248 @@
+"""Links: Zenoh position latency through a router, and MAVLink setpoint-to-actuator latency.
+
+Zenoh: N aircraft (one Zenoh client session each, through the adapter's KeySubscriber, in
+``WORKERS`` processes so N processes do not swamp two cores) each publish a NeighbourPlan (its
+wire form) once per outer step (1/tau; tau = DMPC_TAU = 1 s, so real time) through one ``aeroswarm
+router`` process on loopback, and each receives every other's; latency is from just before
+``put`` to the receiver's callback (bench/links_zenoh_worker.py). Also at ten times the outer-loop
+rate (a swarm run at 10x real time) up to 50 aircraft: at 100, the 99,000 Python callbacks a second
+in two harness processes are the limit, not Zenoh. The cost of decoding one plan
+(``wire.decode``), which every companion pays N - 1 times per outer step, is measured beside.
+
+MAVLink: one world (sim.world, one airframe) in this process, one ``aeroswarm autopilot`` process
+in GUIDED, and a companion process (bench/links_companion.py, a real CompanionLink) that answers
+each LOCAL_POSITION_NED with SET_POSITION_TARGET_LOCAL_NED at once. The latency is from just
+before the companion's send to the world's receiving the autopilot's HIL_ACTUATOR_CONTROLS for
+that step (the autopilot holds that step's answer until the setpoint is in: lockstep), over real
+UDP and TCP.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).parent
+sys.path.insert(0, str(ROOT))
+
+from gcs.launcher import _cpu_s  # noqa: E402
+
+WORKERS = 2
+PORT_OFFSET = 800
+"""Ports of this suite: 7447+800.. (routers), 4560+950 (HIL), 14540+950 (companion link)."""
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "autopilot.cli", *args]
+
+
+def _pct(a: np.ndarray) -> dict[str, float]:
+    if a.size == 0:
+        return {"samples": 0, "p50_ms": float("nan"), "p99_ms": float("nan"),
+                "max_ms": float("nan")}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"samples": int(a.size), "p50_ms": float(p50) * 1e3, "p99_ms": float(p99) * 1e3,
+            "max_ms": float(a.max()) * 1e3}
+
+
+def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 30.0) -> None:
+    """Until something accepts TCP on loopback ``port`` (the router is up)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the router on port {port} did not come up") from None
+            time.sleep(0.05)
+
+
+def zenoh_latency(n: int, period_s: float, duration_s: float, port: int) -> dict[str, Any]:
+    """p50/p99 of n aircraft publishing every ``period_s`` through a router for ``duration_s``."""
+    router_ep = f"tcp/127.0.0.1:{port}"
+    with tempfile.TemporaryDirectory() as tmp:
+        router = subprocess.Popen(_cli("--log-level", "WARNING", "router", "--listen", router_ep))
+        workers: list[subprocess.Popen[bytes]] = []
+        try:
+            _wait_listening(port, router)
+            start = time.monotonic() + 4.0 + 0.05 * n
+            per = -(-n // WORKERS)
+            shares = [(w * per, min(per, n - w * per)) for w in range(WORKERS)
+                      if n - w * per > 0]
+            outs = [str(Path(tmp) / f"w{w}") for w in range(len(shares))]
+            for (first, count), out in zip(shares, outs, strict=True):
+                workers.append(subprocess.Popen(
+                    [sys.executable, str(HERE / "links_zenoh_worker.py"), router_ep, f"bench{n}",
+                     str(first), str(count), str(n), str(period_s), str(start),
+                     str(duration_s), out, *(o + ".ready" for o in outs)]))
+            cpu0 = None
+            while time.monotonic() < start:
+                time.sleep(0.05)
+            cpu0 = _cpu_s(router.pid)
+            for p in workers:
+                p.wait(duration_s + 60)
+            cpu1 = _cpu_s(router.pid)
+        finally:
+            for p in workers:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+            router.terminate()
+            router.wait(10)
+        lat = np.concatenate([np.load(o + ".npy") for o in outs])
+        counts = [json.loads(Path(o + ".json").read_text()) for o in outs]
+    # Every neighbour's plan sent after the first period, to each of the n - 1 others.
+    expected = (n - 1) * sum(int(c["counted"]) for c in counts)
+    res = {"aircraft": n, "rate_hz": 1.0 / period_s, "duration_s": duration_s,
+           "expected": expected, "lost": expected - int(lat.size),
+           "all_connected": all(c["all_seen"] for c in counts), **_pct(lat)}
+    if cpu0 is not None and cpu1 is not None:
+        res["router_cpu_pct"] = 100.0 * (cpu1 - cpu0) / duration_s
+    return res
+
+
+def mavlink_latency(sim_s: float, interval_us: int = 100_000) -> dict[str, Any]:
+    """Setpoint-to-actuator latency of one autopilot process in lockstep, ``sim_s`` flown."""
+    from autopilot.geo import GeoOrigin
+    from autopilot.params import ParamStore
+    from sim.airframe import InitialCondition
+    from sim.world import PARAMS, World, WorldConfig
+
+    hil, cmp_port = 4560 + PORT_OFFSET + 150, 14540 + PORT_OFFSET + 150
+    with tempfile.TemporaryDirectory() as tmp:
+        ready = Path(tmp) / "ap.ready"
+        ap = subprocess.Popen(_cli("--log-level", "WARNING", "autopilot", "--instance", "0",
+                                   "--sim-base-port", str(hil),
+                                   "--companion-bind", f"127.0.0.1:{cmp_port}",
+                                   "--gcs", f"127.0.0.1:{14550 + PORT_OFFSET + 150}",
+                                   "--ready-file", str(ready), "-p", "AP_SITL_GUIDED_S=2"))
+        cmp_out = str(Path(tmp) / "companion.json")
+        comp = subprocess.Popen([sys.executable, str(HERE / "links_companion.py"),
+                                 f"127.0.0.1:{cmp_port}", str(interval_us), cmp_out])
+        replied: dict[int, float] = {}
+        try:
+            deadline = time.monotonic() + 60
+            while not (ready.exists() and Path(cmp_out + ".ready").exists()):
+                if time.monotonic() > deadline or ap.poll() is not None:
+                    raise RuntimeError("autopilot or companion did not come up")
+                time.sleep(0.05)
+            time.sleep(1.0)  # the companion's stream request applied before step 0
+            world = World(WorldConfig(GeoOrigin(41.1, 14.2, 50.0),
+                                      [InitialCondition((0.0, 0.0, -300.0), 0.0, 30.0)],
+                                      base_port=hil, params=ParamStore(PARAMS)))
+            inner = world._await_replies
+
+            def timed(now_us: int) -> None:
+                inner(now_us)
+                replied[now_us // 1000] = time.monotonic()  # the step's answer is in
+
+            world._await_replies = timed  # type: ignore[method-assign]
+            try:
+                world.run(sim_s)
+            finally:
+                world.close()
+            ap.wait(20)
+        finally:
+            comp.terminate()
+            comp.wait(10)
+            if ap.poll() is None:
+                ap.kill()
+                ap.wait()
+        sent = json.loads(Path(cmp_out).read_text())
+    # Only states after GUIDED (2 s) and a settled start: the setpoint is what flies.
+    lat = np.asarray([replied[t_us // 1000] - t0 for t_us, t0 in sent
+                      if t_us >= 3_000_000 and t_us // 1000 in replied])
+    return {"sim_s": sim_s, "setpoint_interval_ms": interval_us / 1000,
+            "setpoints": len(sent), **_pct(lat)}
+
+
+def decode_us(repeats: int = 2000) -> float:
+    """Median microseconds of one ``wire.decode`` of a NeighbourPlan (batches of 100)."""
+    from autopilot.msg import wire
+    from autopilot.msg.dmpc import NeighbourPlan
+
+    b = wire.encode(NeighbourPlan(1, 1.0, (100.0, 0.0), (30.0, 0.0), (600.0, 0.0), 19.0,
+                                  (30.0, 0.0), 12.0, 1.6))
+    per = []
+    for _ in range(repeats // 100):
+        t = time.process_time()
+        for _ in range(100):
+            wire.decode(NeighbourPlan, b)
+        per.append((time.process_time() - t) / 100 * 1e6)
+    return float(np.median(per))
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    dur = 10.0 if quick else 30.0
+    zen = []
+    for k, n in enumerate((10, 50, 100)):
+        for period in (1.0, 0.1) if n <= 50 else (1.0,):
+            zen.append(zenoh_latency(n, period, dur, 7447 + PORT_OFFSET + 2 * k
+                                     + (period < 1.0)))
+    return {"zenoh": zen, "mavlink": mavlink_latency(20.0 if quick else 60.0),
+            "workers": WORKERS, "decode_us": decode_us()}
+
+
+def markdown(res: dict[str, Any], prev: dict[str, Any] | None) -> str:
+    from report import pair
+
+    def prev_row(n: int, rate: float) -> dict[str, Any] | None:
+        for r in (prev or {}).get("zenoh", []):
+            if r["aircraft"] == n and abs(r["rate_hz"] - rate) < 1e-9:
+                return r
+        return None
+
+    lines = ["## Links", "",
+             "Zenoh: N aircraft, each its own Zenoh client session, publish a `NeighbourPlan` "
+             f"once per outer step through one `aeroswarm router` on loopback ({res['workers']} "
+             "worker processes hold the sessions), and every aircraft receives every other's "
+             "(N(N-1) deliveries per step), as the companions do. Latency: from just before "
+             "`put` to the receiver's callback. 1 Hz is the outer-loop rate in real time "
+             "(DMPC_TAU = 1 s); 10 Hz is a swarm run at 10x real time (up to 50 aircraft: at "
+             "100 the harness's Python callbacks, 99,000 a second in two processes, are the "
+             "limit). Lost: plans sent and never received. Target: p99 under 5 ms at 100 "
+             "aircraft.", "",
+             "| aircraft | rate (Hz) | samples | lost | p50 (ms) | p99 (ms) | max (ms) "
+             "| router CPU (%) |",
+             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in res["zenoh"]:
+        p = prev_row(r["aircraft"], r["rate_hz"])
+        lines.append(
+            f"| {r['aircraft']} | {r['rate_hz']:g} | {r['samples']} | {r['lost']} "
+            f"| {pair(p['p50_ms'] if p else None, r['p50_ms'], '{:.2f}')} "
+            f"| {pair(p['p99_ms'] if p else None, r['p99_ms'], '{:.2f}')} | {r['max_ms']:.1f} "
+            f"| {r.get('router_cpu_pct', float('nan')):.1f} |")
+    if "decode_us" in res:
+        d = res["decode_us"]
+        lines += ["", f"Decoding one plan (`wire.decode`, JSON to the frozen dataclass) costs "
+                  f"{d:.0f} us of CPU: a companion of a 100-aircraft swarm spends "
+                  f"{99 * d / 1e3:.0f} ms per outer step on its neighbours' plans, on top of "
+                  "the transport above."]
+    m = res["mavlink"]
+    pm = (prev or {}).get("mavlink")
+    lines += ["", "MAVLink setpoint to actuator: one `aeroswarm autopilot` process in GUIDED, "
+              "in lockstep with the world (this process) over TCP and with a companion "
+              "(`bench/links_companion.py`, a real `CompanionLink`) over UDP that answers each "
+              f"LOCAL_POSITION_NED (every {m['setpoint_interval_ms']:g} ms of simulated time) "
+              "at once. Latency: from just before the companion sends "
+              "SET_POSITION_TARGET_LOCAL_NED to the world holding the autopilot's "
+              "HIL_ACTUATOR_CONTROLS of that step (computed with that setpoint).", "",
+              "| samples | p50 (ms) | p99 (ms) | max (ms) |", "| ---: | ---: | ---: | ---: |",
+              f"| {m['samples']} | {pair(pm['p50_ms'] if pm else None, m['p50_ms'], '{:.3f}')} "
+              f"| {pair(pm['p99_ms'] if pm else None, m['p99_ms'], '{:.3f}')} "
+              f"| {m['max_ms']:.2f} |"]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(json.dumps(run("--quick" in sys.argv), indent=1))

@@ -1,0 +1,182 @@
+"""The fault-injection suite on real processes: two ``aeroswarm chaos`` runs of
+scenarios/short.toml side by side, one with process and link faults, one with sensor and wind
+faults, each fault at its own time; every assertion reads the run's summary.json (its ``faults``
+section, from the MCAP) or the MCAP itself.
+
+The recorder's own SIGKILL / SIGTERM cases are tests/integration/test_recorder.py
+(test_sigkill_leaves_a_file_readable_up_to_its_last_chunk,
+test_sigterm_finishes_a_file_whose_counts_match_what_was_sent); here every run's recorder is
+stopped with SIGTERM and its counts are checked against what it received.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from gcs.chaos import ChaosLauncher
+from gcs.launcher import Ports, RunResult
+from gcs.recorder import read_messages
+
+ROOT = Path(__file__).parents[2]
+SHORT = str(ROOT / "scenarios" / "short.toml")
+HERE = Path(__file__).parent
+
+pytestmark = pytest.mark.sitl
+
+FS_OFFB_LOSS_T = 1.0
+FS_GPS_T = 10.0
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, RunResult]:
+    """Both runs at once (ports offset 500 and 600): the suite's wall time is the slower one."""
+    out: dict[str, Any] = {}
+    # Made here, not in the threads: pytest's numbered temporary directories are not thread-safe.
+    dirs = {name: tmp_path_factory.mktemp(name) for name in ("process", "sensor")}
+
+    def fly(name: str, faults: str, offset: int, gcs: int) -> None:
+        try:
+            out[name] = ChaosLauncher(SHORT, dirs[name],
+                                      faults_path=str(HERE / faults),
+                                      ports=Ports(offset=offset, gcs=gcs), progress=False).run()
+        except Exception as exc:  # noqa: BLE001 - re-raised in the test thread
+            out[name] = exc
+
+    threads = [threading.Thread(target=fly, args=("process", "process_faults.toml", 500, 25050)),
+               threading.Thread(target=fly, args=("sensor", "sensor_faults.toml", 600, 25060))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for v in out.values():
+        if isinstance(v, Exception):
+            raise v
+    return out
+
+
+def _fault(res: RunResult, kind: str) -> dict[str, Any]:
+    return next(f for f in res.summary["faults"]["faults"] if f["kind"] == kind)
+
+
+def _topic_times(res: RunResult, topic: str) -> list[float]:
+    return [m.log_time / 1e9 for _, ch, m in read_messages(res.mcap) if ch.topic == topic]
+
+
+@pytest.mark.parametrize("name", ["process", "sensor"])
+def test_no_crash_no_lost_message_no_violation(runs, name):
+    res = runs[name]
+    s, fs = res.summary, res.summary["faults"]
+    assert fs["chaos_errors"] == [], fs["chaos_errors"]
+    assert all(f["injected"] for f in fs["faults"]), fs["faults"]
+    assert fs["crashes"] == 0, fs["crashed"]
+    assert fs["mcap_lost_messages"] == 0 and fs["recorder_kernel_drops"] == 0, fs
+    stats = json.loads((res.out_dir / "run.mcap.stats.json").read_text())
+    assert stats["frames"] == stats["messages"]["/mavlink/raw"] == stats["tlog_frames"]
+    assert s["separation_violations"] == 0, s["min_separation_m"]
+    assert s["obstacle_violations"] == 0, s["min_obstacle_clearance_m"]
+    for f in fs["faults"]:
+        assert not f["during"]["violation"], f
+
+
+REJOIN = pytest.mark.xfail(strict=True, reason=(
+    "known: a follower that a failsafe took out of the formation (hundreds of metres behind "
+    "its slot) is flown in GUIDED again but does not come back to its slot within the run "
+    "(DMPC layer 1; docs/reliability.md, 'Known problems')"))
+
+
+def test_killed_companion_loiters_within_the_failsafe_time_and_is_guided_again(runs):
+    f = _fault(runs["process"], "kill_companion")
+    # The autopilot's own measure: the time since the last setpoint when it switched.
+    assert f["setpoint_lost_s"] is not None and f["setpoint_lost_s"] <= FS_OFFB_LOSS_T + 0.05, f
+    # From the kill as the GCS saw it: at most one outer step tau more.
+    assert f["failsafe_s"] is not None and f["failsafe_s"] <= f["failsafe_limit_s"] + 0.5, f
+    assert not f["to_faulted_aircraft"]["violation"], f["to_faulted_aircraft"]
+    assert f["guided_again_s"] is not None and f["guided_again_s"] >= f["restarted_s"], f
+
+
+@REJOIN
+def test_restarted_companion_rejoins_the_formation(runs):
+    f = _fault(runs["process"], "kill_companion")
+    assert f["rejoined_s"] is not None, f
+
+
+def test_killed_autopilot_is_named_by_the_world_and_others_treat_it_as_stale(runs):
+    res = runs["process"]
+    f = _fault(res, "kill_autopilot")
+    lost = f["world_lost_link"]
+    assert lost is not None and "autopilot 2" in lost["reason"], f
+    assert 0.0 <= f["world_report_latency_s"] <= 0.5, f
+    assert not f["to_faulted_aircraft"]["violation"], f["to_faulted_aircraft"]
+    # The others plan around its last plan as a stale neighbour from then on.
+    after = [json.loads(m.data)["stale_neighbours"] for _, ch, m in read_messages(res.mcap)
+             if ch.topic == "/uav0/dmpc" and m.log_time / 1e9 > f["start_s"] + 3.0]
+    assert after and min(after) >= 1, after[:5]
+
+
+def test_router_restart_reconnects_the_swarm(runs):
+    res = runs["process"]
+    f = _fault(res, "kill_router")
+    assert f["restarted_s"] is not None
+    for u in (0, 1):  # the live companions' statuses reach the recorder over Zenoh again
+        assert f["bus_gap_s"][str(u)] is not None, f["bus_gap_s"]
+        t = _topic_times(res, f"/uav{u}/dmpc")
+        assert any(x > f["restarted_s"] for x in t), (u, t[-3:])
+
+
+@pytest.mark.parametrize("kind, aircraft", [("mavlink_flood", 0), ("nan_setpoints", 1)])
+def test_floods_kill_nothing_and_the_output_rate_holds(runs, kind, aircraft):
+    res = runs["process"]
+    f = _fault(res, kind)
+    # How fast the sender managed is the load generator's figure (docs/reliability.md), not the
+    # system's: asserted only to have flooded at all.
+    assert f["frames_sent"] > 1000, f
+    for u, r in f["output_rate_ratio"].items():
+        if r is not None:
+            assert 0.9 <= r <= 1.1, (u, r)
+    ap = res.summary["faults"]["autopilots"][str(aircraft)]
+    if kind == "mavlink_flood":
+        assert ap["mavlink_bad_frames"] > 0, ap
+    else:
+        assert ap["setpoints_rejected"] > 0, ap
+
+
+def test_gps_loss_loiters_after_fs_gps_t_and_is_guided_again(runs):
+    f = _fault(runs["sensor"], "gps_loss")
+    assert f["failsafe_s"] is not None and FS_GPS_T <= f["failsafe_s"] <= FS_GPS_T + 1.0, f
+    assert "GPS lost" in f["failsafe_text"], f
+    assert f["guided_again_s"] is not None and f["guided_again_s"] >= f["start_s"] + 30.0, f
+
+
+@REJOIN
+def test_follower_rejoins_after_the_gps_outage(runs):
+    f = _fault(runs["sensor"], "gps_loss")
+    assert f["rejoined_s"] is not None, f
+
+
+@pytest.mark.parametrize("kind", ["imu_bias", "gust"])
+def test_imu_bias_and_gust_are_flown_through(runs, kind):
+    res = runs["sensor"]
+    f = _fault(res, kind)
+    assert f["injected"] and not f["during"]["violation"], f
+    # Still under its companion's control: no failsafe mode during the fault.
+    assert all(m == "GUIDED" for _, m in f["modes"]), f["modes"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("AEROSWARM_SLOW"), reason="minutes long: AEROSWARM_SLOW=1")
+def test_paper_scenario_full_fault_set(tmp_path):
+    res = ChaosLauncher(str(ROOT / "scenarios" / "paper.toml"), tmp_path,
+                        faults_path=str(HERE / "paper_faults.toml"),
+                        ports=Ports(offset=500, gcs=25050), progress=False).run()
+    s, fs = res.summary, res.summary["faults"]
+    assert fs["chaos_errors"] == [] and all(f["injected"] for f in fs["faults"]), fs
+    assert fs["crashes"] == 0, fs["crashed"]
+    assert fs["mcap_lost_messages"] == 0, fs
+    assert s["separation_violations"] == 0, s["min_separation_m"]
+    assert s["obstacle_violations"] == 0, s["min_obstacle_clearance_m"]
