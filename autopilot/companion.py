@@ -77,6 +77,7 @@ class Companion:
 
     def stop(self) -> None:
         self._stop = True
+        self.bus.interrupt()  # a step waiting for neighbours' plans must not hold up SIGTERM
 
     def run(self) -> None:
         sel = selectors.DefaultSelector()

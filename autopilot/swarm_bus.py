@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -107,6 +108,7 @@ class SwarmBus:
         self._on_plan_hook = on_plan
         """Called on Zenoh's thread with every decoded neighbour plan (latency benchmark)."""
         self._lock = threading.Lock()
+        self._interrupted = False
         self._cond = threading.Condition(self._lock)
         self._plans: dict[int, NeighbourPlan] = {}
         self._history: dict[int, list[NeighbourPlan]] = {}
@@ -215,8 +217,22 @@ class SwarmBus:
                 return ready(self._plans, live)
             return all(u in self._plans and self._plans[u].time_s >= min_time_s for u in live)
 
+        # Short waits, so a SIGTERM (interrupt()) ends the wait at once, not after timeout_s.
+        deadline = time.monotonic() + timeout_s
         with self._cond:
-            return self._cond.wait_for(done, timeout=timeout_s)
+            while not done():
+                left = deadline - time.monotonic()
+                if self._interrupted or left <= 0.0:
+                    return False
+                self._cond.wait(min(left, 0.1))
+            return True
+
+    def interrupt(self) -> None:
+        """End any wait_for_plans now and from now on (the process is stopping).
+
+        Safe from a signal handler: it only sets a flag, which the waiter polls.
+        """
+        self._interrupted = True
 
     def close(self) -> None:
         for obj in (self._live_sub, self._token, self._cmd_sub, self._sub, self._pub,

@@ -81,3 +81,23 @@ def test_a_step_plans_with_the_previous_steps_plans_even_if_newer_ones_arrived(r
     finally:
         a.close()
         b.close()
+
+
+def test_a_signal_ends_a_wait_for_a_silent_neighbour_at_once(router):
+    # A companion stopping on SIGTERM while it waits out a live but silent neighbour: the
+    # handler only calls interrupt(); the 30 s wait must end then, not when it times out.
+    import signal
+
+    a, b = SwarmBus("t5", 0, connect=[router]), SwarmBus("t5", 1, connect=[router])
+    old = signal.signal(signal.SIGALRM, lambda *_: a.interrupt())
+    try:
+        assert a.wait_for_plans(0.0, 5.0, ready=lambda p, live: live == {1})
+        signal.setitimer(signal.ITIMER_REAL, 0.3)
+        t0 = time.monotonic()
+        assert a.wait_for_plans(1.0, 30.0) is False  # b is alive and never publishes
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, old)
+        a.close()
+        b.close()
