@@ -47,7 +47,9 @@ PROCESS_PARAMS = (
           "Wall time to keep retrying the connection to the world's HIL port."),
     Param("AP_CMP_LOCKSTEP", 1, "", 0, 1,
           "1: the companion's outer step is part of the lockstep (wait for its setpoint).", int),
-    Param("AP_CMP_WAIT_S", 10.0, "s", 0.01, 600,
+    # Longer than the companion's own wait for a silent neighbour (DMPC_NBR_WAIT_S, 10 s) plus a
+    # step, or a healthy companion that waits one out is left behind at the same moment.
+    Param("AP_CMP_WAIT_S", 20.0, "s", 0.01, 600,
           "Wall time to wait for the companion's setpoint before leaving it behind."),
     Param("AP_SITL_GUIDED_S", -1.0, "s", -1.0, 3600,
           "SITL start script: from this simulated time on, arm (once the pre-arm checks pass) "
