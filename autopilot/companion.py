@@ -74,6 +74,8 @@ class Companion:
         self._last_hb_us = -1_000_000_000
         self._left_behind: set[int] = set()
         """Live neighbours not waited for, since their plans stopped (see _await_neighbours)."""
+        self._capped: tuple[str, ...] = ()
+        """Lost neighbours whose circle is held at DMPC_STALE_CAP_S (logged when it changes)."""
 
     def stop(self) -> None:
         self._stop = True
@@ -152,6 +154,12 @@ class Companion:
         step = self.planner.step(t_s, x, goal_ne_m=self.mission.goal_ne_m,
                                  neighbours=neighbours, obstacles=self.mission.obstacles,
                                  formation=self.mission.formation, stale=stale)
+        capped = tuple(n.split(":")[1] for n in step.waypoint.notes if n.endswith(":stale_cap"))
+        if capped != self._capped:
+            log.info("companion %d: t = %.1f s: lost neighbours held at DMPC_STALE_CAP_S = %g s "
+                     "(avoided as fixed regions): %s", self.instance, t_s,
+                     self.params["DMPC_STALE_CAP_S"], list(capped) or "none")
+            self._capped = capped
         self.bus.publish(step.plan)
         self.bus.publish_status(step.status)
         self.link.send_accel(st.time_us, step.accel_ne_m_s2, float(self.params["CMP_ALT_M"]))

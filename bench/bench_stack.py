@@ -199,8 +199,10 @@ def markdown(res: dict, prev: dict | None) -> str:
              "lockstep (companions included). 1-20 aircraft fly a line-abreast formation; 50 and "
              "100 a generated scenario (`aeroswarm gen-scenario`, one V per 20 aircraft, one "
              "obstacle per 10) with the world split over the given number of processes "
-             "(`aeroswarm run --worlds K`). Targets: the paper scenario (5 aircraft) at 20x real "
-             "time or better; 50 aircraft at 1x or better.", "",
+             "(`aeroswarm run --worlds K`; on two cores that lifts the world's one-core limit, "
+             "but the total CPU per simulated second in the next table bounds the real-time "
+             "factor). Targets: the paper scenario (5 aircraft) at 20x real time or better; 50 "
+             "aircraft at 1x or better.", "",
              "| aircraft | worlds | simulated s | world wall s | real-time factor | "
              "DMPC step p50 ms |", "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:

@@ -79,8 +79,10 @@ def markdown(res: dict, prev: dict | None) -> str:
         "## World: airframe steps per second (issue 2)",
         "",
         "The world with N JSBSim airframes at 120 Hz, each on its own TCP HIL link in lockstep "
-        "against a trivial responder process (`bench/hil_responder.py`) that answers every "
-        "HIL_SENSOR at once. Target: 5 airframes at 120 Hz at least 50x real time on one core.",
+        "(default `SIM_HIL_HZ` = 60: one exchange per two physics steps) against a trivial "
+        "responder process (`bench/hil_responder.py`) that answers every HIL_SENSOR at once. "
+        "Target: 5 airframes at 120 Hz at least 50x real time on one core. Steps per second "
+        "count physics steps.",
         "",
         "JSBSim alone (one airframe, no sensors, no link): "
         + pair((prev or {}).get("jsbsim_alone_steps_per_s"), res["jsbsim_alone_steps_per_s"],

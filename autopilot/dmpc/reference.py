@@ -124,6 +124,11 @@ PARAMS = (
           "Delta_j = V_CRUISE tau; 0: the paper's circle about its last point.", int),
     Param("DMPC_DELTA_TRK", 5.0, "m", 0.0, 500.0,
           "Inner-loop tracking error added to the tube's position extent to make delta_i."),
+    Param("DMPC_STALE_CAP_S", 20.0, "s", 1.0, 3600.0,
+          "A neighbour's plan older than this while another neighbour's plan is current (it "
+          "is lost, not us) stops growing: its circle (8) keeps the radius it had at this age "
+          "(V_CRUISE x this beyond a fresh one) and is avoided as a fixed region. The default, "
+          "N tau, keeps its last known position inside the circle."),
 )
 
 
@@ -183,6 +188,7 @@ class WaypointConfig:
     look_s: float = 20.0
     nbr_predict: bool = True
     form_brake_m_s2: float = 0.5
+    stale_cap_s: float = 20.0
 
     def __post_init__(self) -> None:
         if not self.tau_s > 0.0:
@@ -228,6 +234,7 @@ class WaypointConfig:
             v_lead_m_s=float(v["DMPC_V_LEAD"]),
             nbr_predict=bool(int(v["DMPC_NBR_PREDICT"])),
             form_brake_m_s2=float(v["DMPC_FORM_BRAKE"]),
+            stale_cap_s=float(v["DMPC_STALE_CAP_S"]),
         )
 
     @property
@@ -392,7 +399,8 @@ def obstacle_speed(obs: Obstacle) -> float:
 
 
 def _predicted_circle(cfg: WaypointConfig, nb: NeighbourPlan, c: Array, nstep: Array,
-                      point_time_s: float, psi: float) -> tuple[Array, float]:
+                      point_time_s: float, psi: float, capped: bool = False
+                      ) -> tuple[Array, float]:
     """(8) with the neighbour's next point predicted: j's new point lies in its own B_j, the
     step from its last point of length ``[d_min, d_max]`` within ``+-psi`` of its last step
     (a swarm of one type: j's B has our numbers). The disc about B_j's middle,
@@ -400,25 +408,35 @@ def _predicted_circle(cfg: WaypointConfig, nb: NeighbourPlan, c: Array, nstep: A
     d_min tan psi))`` covers B_j, so it replaces ``Delta_j = V_cruise tau`` (46 m) by about 13 m.
     Why: with the tube identified from SITL (delta ~ 20.6 m) the paper's circle is 90 m, and
     a 100 m V slot, 79 m from the leader's last point, lies inside it: the followers could never
-    take their slots. A stale plan still grows by ``V_cruise`` per second of extra age."""
+    take their slots. A stale plan still grows by ``V_cruise`` per second of extra age (up to
+    ``DMPC_STALE_CAP_S`` when ``capped``, see :func:`neighbour_radius`)."""
     u = nstep / float(np.hypot(*nstep))
     a_c = 0.5 * (cfg.d_min + cfg.d_max)
     r_b = math.hypot(0.5 * (cfg.d_max - cfg.d_min),
                      max(cfg.d_max * math.sin(psi), cfg.d_min * math.tan(psi)))
-    age = point_time_s - nb.point_time_s
+    age = _age(cfg, nb, point_time_s, capped)
     d = (cfg.r_uav_m + nb.radius_m + cfg.delta_m + nb.delta_m + r_b
          + cfg.v_max_m_s * max(0.0, age - cfg.tau_s))
     return np.asarray(c + a_c * u, dtype=float), float(d)
 
 
-def neighbour_radius(cfg: WaypointConfig, nb: NeighbourPlan, point_time_s: float) -> float:
+def _age(cfg: WaypointConfig, nb: NeighbourPlan, point_time_s: float, capped: bool) -> float:
+    age = point_time_s - nb.point_time_s
+    return min(age, cfg.stale_cap_s) if capped else age
+
+
+def neighbour_radius(cfg: WaypointConfig, nb: NeighbourPlan, point_time_s: float,
+                     capped: bool = False) -> float:
     """Avoidance radius of neighbour ``nb`` for a new point at ``point_time_s``, eq. (8).
 
     ``R_i + R_j + delta_i + delta_j + V_max * max(tau, age)``, ``age = point_time_s -
     nb.point_time_s``: one step of travel (Delta_j) for a fresh plan, and the top speed times the
-    age for a stale one, since j may have flown anywhere in that time.
+    age for a stale one, since j may have flown anywhere in that time. ``capped`` (j is lost
+    while others are heard, see :func:`waypoint_step`): the age counts up to
+    ``DMPC_STALE_CAP_S`` only, so the circle stops growing and stays a fixed region; never
+    smaller than it was.
     """
-    age = point_time_s - nb.point_time_s
+    age = _age(cfg, nb, point_time_s, capped)
     return (
         cfg.r_uav_m + nb.radius_m + cfg.delta_m + nb.delta_m
         + cfg.v_max_m_s * max(cfg.tau_s, age)
@@ -652,22 +670,35 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # --- hazards (relative to p), (1a) and (1b)
     hazards: list[_Hazard] = []
     cut = max(cfg.cutoff_m, 2.0 * cfg.d_max)
+    # A plan older than DMPC_STALE_CAP_S stops growing only while another neighbour's plan is
+    # current: then that neighbour is lost (dead, cut off), not we. A circle growing by V_max
+    # per second outruns every aircraft (V_lead < V_max), so it would hold the others in
+    # fallback for good. With nobody current (our own link or the router is down) every
+    # neighbour may be anywhere and keeps growing (more careful, never careless).
+    fresh_s = 1.5 * cfg.tau_s
+    any_current = any(inp.point_time_s - nb.point_time_s <= fresh_s for nb in neighbours)
     for nb in neighbours:
         c = np.asarray(nb.planned_point_ne_m, dtype=float) - p
-        d = neighbour_radius(cfg, nb, inp.point_time_s)
+        capped = any_current and inp.point_time_s - nb.point_time_s > cfg.stale_cap_s
+        if capped:
+            notes.append(f"1a:uav{nb.uav_id}:stale_cap")
+        d = neighbour_radius(cfg, nb, inp.point_time_s, capped)
         if float(np.hypot(*c)) - d > cut:
             continue  # cannot reach the circle within the horizon the cut-off stands for
         nstep = np.asarray(nb.planned_step_ne_m, dtype=float)
         core = cfg.r_uav_m + nb.radius_m
         if cfg.nbr_predict and _finite(nstep) and float(np.hypot(*nstep)) > 1e-6:
-            c, d = _predicted_circle(cfg, nb, c, nstep, inp.point_time_s, psi)
+            c, d = _predicted_circle(cfg, nb, c, nstep, inp.point_time_s, psi, capped)
         # Fallback tiers: the tracking margins delta are given up, never the neighbour's
         # possible travel (the disc over B_j, or Delta_j for the paper's circle): a reference
         # R_i + R_j from its last point alone lets two boxed aircraft plan into each other
         # (measured: a 10-aircraft V collided that way).
         travel = max(0.0, d - (core + cfg.delta_m + nb.delta_m))
-        hazards.append(_Hazard(f"1a:uav{nb.uav_id}", c, d, cfg.edges_uav, False,
-                               nstep if _finite(nstep) else zero,
+        # A capped circle is a fixed region: avoided like an obstacle (static, with the
+        # obstacles' turn look-ahead), since a circle that big is not passed like an aircraft.
+        hazards.append(_Hazard(f"1a:uav{nb.uav_id}", c, d,
+                               cfg.edges_obs if capped else cfg.edges_uav, capped,
+                               zero if capped or not _finite(nstep) else nstep,
                                core + travel + 0.5 * (cfg.delta_m + nb.delta_m),
                                core + travel))
     for ob in obstacles:
@@ -1194,6 +1225,8 @@ class WaypointGenerator:
         self.z_prev = np.asarray(z0, dtype=float).reshape(2).copy()
         self.z_prev2 = self.z_prev - cfg.d_min * geo.unit(heading0_rad)
         self.counts: dict[WaypointStatus, int] = {s: 0 for s in WaypointStatus}
+        self.stale_caps = 0
+        """Steps in which a lost neighbour's circle was held at DMPC_STALE_CAP_S."""
         self.last: WaypointResult | None = None
 
     def step(
@@ -1211,6 +1244,7 @@ class WaypointGenerator:
             self.uav_id, point_time_s, self.z_prev, self.z_prev2, goal_ne_m, neighbours,
             obstacles, formation, region_z))
         self.counts[res.status] += 1
+        self.stale_caps += any(n.endswith(":stale_cap") for n in res.notes)
         if res.status is not WaypointStatus.FALLBACK_INVALID:
             self.z_prev2, self.z_prev = self.z_prev, res.point.copy()
         self.last = res

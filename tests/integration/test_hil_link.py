@@ -222,7 +222,9 @@ def test_the_goal_world_sets_the_stop_step_of_the_others(port_block, tmp_path):
                              stop_at_goal=goal, stop_file=stop_file))
     serve(lead, [0], base, 5.0)
     rep = lead.last_report
-    assert rep.stopped_by == "goal" and rep.steps == 1 + 60
+    assert rep.stopped_by == "goal" and rep.goal_time_s is not None
+    assert rep.goal_time_s <= 2 / 120  # on the first exchange
+    assert 0.5 - 1e-9 <= rep.steps / 120 - rep.goal_time_s <= 0.5 + 2 / 120  # 0.5 s on
     # The other world, which cannot see the leader, stops on that same step.
     other = World(WorldConfig(ORIGIN, ics[1:], seed=1, base_port=base, params=store, ids=[1],
                               stop_at_goal=goal, stop_file=stop_file))

@@ -267,6 +267,49 @@ def test_stale_neighbour_radius_grows_with_age() -> None:
         assert rad - 1e-6 <= dist <= rad / math.cos(math.pi / CFG.edges_uav) + 1e-6
 
 
+def _fly_past_a_lost_neighbour(with_current_neighbour: bool) -> tuple[WaypointGenerator, float,
+                                                                      list[float]]:
+    """Steps a generator north to a goal 4 km away, past a neighbour whose last plan (600 m
+    east of the track at half way) went stale at t = 0; optionally with a second neighbour whose
+    plan is current every step. Returns the generator, the distance left to the goal and the
+    distance of every new point to the lost neighbour's point."""
+    gen = WaypointGenerator(WaypointConfig(tau_s=TAU, delta_m=DELTA), 1, np.zeros(2), 0.0)
+    lost = plan(2, (2000.0, 600.0), point_time_s=0.0)
+    goal = np.array([4000.0, 0.0])
+    dists = []
+    for k in range(1, 160):
+        t_point = k + 20.0
+        nbs = [lost]
+        if with_current_neighbour:
+            nbs.append(plan(3, (-2500.0, -2500.0), point_time_s=t_point - TAU))
+        gen.step(t_point, goal_ne_m=goal, neighbours=nbs)
+        dists.append(float(np.linalg.norm(gen.z_prev - np.array(lost.planned_point_ne_m))))
+        if np.linalg.norm(gen.z_prev - goal) < 50.0:
+            break
+    return gen, float(np.linalg.norm(gen.z_prev - goal)), dists
+
+
+def test_lost_neighbour_circle_stops_growing_at_the_stale_cap() -> None:
+    lost = plan(2, (2000.0, 600.0), point_time_s=0.0)
+    cap = CFG.stale_cap_s
+    r_cap = neighbour_radius(CFG, lost, cap)
+    # Never smaller than a fresh one or than it was at the cap: more careful, not careless.
+    assert r_cap == pytest.approx(neighbour_radius(CFG, lost, CFG.tau_s) + CFG.v_max_m_s * (
+        cap - CFG.tau_s))
+    assert neighbour_radius(CFG, lost, 500.0, capped=True) == r_cap
+    assert neighbour_radius(CFG, lost, 500.0) > 10 * r_cap
+    # The others are heard: the lost one's circle is held at r_cap, avoided all the way, and
+    # the goal is reached without a fallback.
+    gen, left, dists = _fly_past_a_lost_neighbour(with_current_neighbour=True)
+    assert left < 50.0 and gen.fallback_count == 0
+    assert gen.stale_caps == len(dists)
+    assert min(dists) >= r_cap - 1e-6
+    # Nobody heard (our own link down): every circle keeps growing; the circle swallows the
+    # track, the step falls back and the goal is not reached.
+    gen2, left2, _ = _fly_past_a_lost_neighbour(with_current_neighbour=False)
+    assert gen2.stale_caps == 0 and gen2.fallback_count > 0 and left2 > 1000.0
+
+
 def test_far_neighbours_are_cut_off() -> None:
     near = plan(2, (400.0, 300.0))
     far = plan(3, (20000.0, 0.0))
