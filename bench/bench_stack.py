@@ -179,10 +179,13 @@ def _num(v: object) -> float:
 
 def run(quick: bool = False, sizes: list[int] | None = None, duration_s: float | None = None,
         worlds: int | None = None, offset: int = 2000,
-        profile_sizes: tuple[int, ...] = (5, 100)) -> dict[str, object]:
+        profile_sizes: tuple[int, ...] = (5,)) -> dict[str, object]:
     sizes = sizes or ([1, 5, 10] if quick else [1, 5, 10, 20, 50, 100])
     dur = duration_s or (30.0 if quick else 60.0)
-    rows = [stack(n, dur, offset + 200 * k, worlds) for k, n in enumerate(sizes)]
+    # 50 and 100 aircraft take minutes to start and fly below real time: 20 s of flight keeps
+    # `make bench` near 20 minutes (the companions' per-step figure uses the second half).
+    rows = [stack(n, dur if (duration_s or n < 50) else min(dur, 20.0), offset + 200 * k, worlds)
+            for k, n in enumerate(sizes)]
     # Profiling slows every process (cProfile), so it is a separate, shorter run.
     prof = [stack(n, min(dur, 20.0), offset + 200 * (len(sizes) + k), worlds, profile=True)
             for k, n in enumerate(s for s in sizes if s in profile_sizes)]

@@ -1,5 +1,6 @@
 """The fault-injection suite on real processes: two ``aeroswarm chaos`` runs of
-scenarios/short.toml side by side, one with process and link faults, one with sensor and wind
+scenarios/chaos.toml (short.toml with the goal 4.5 km away, so that a follower a failsafe took
+out of the formation has time to come back) side by side, one with process and link faults, one with sensor and wind
 faults, each fault at its own time; every assertion reads the run's summary.json (its ``faults``
 section, from the MCAP) or the MCAP itself.
 
@@ -24,7 +25,7 @@ from gcs.launcher import Ports, RunResult
 from gcs.recorder import read_messages
 
 ROOT = Path(__file__).parents[2]
-SHORT = str(ROOT / "scenarios" / "short.toml")
+SHORT = str(ROOT / "scenarios" / "chaos.toml")
 HERE = Path(__file__).parent
 
 pytestmark = pytest.mark.sitl
@@ -85,9 +86,10 @@ def test_no_crash_no_lost_message_no_violation(runs, name):
 
 
 REJOIN = pytest.mark.xfail(strict=True, reason=(
-    "known: a follower that a failsafe took out of the formation (hundreds of metres behind "
-    "its slot) is flown in GUIDED again but does not come back to its slot within the run "
-    "(DMPC layer 1; docs/reliability.md, 'Known problems')"))
+    "known: the restarted companion's planner starts its 20-step reference window straight "
+    "along the loitering aircraft's heading, often away from its slot, and the reference turns "
+    "at most a_Z tau / v per step (radius ~920 m): the follower ends up km behind its slot, "
+    "minutes from it at the ~10 m/s closing speed (docs/reliability.md, 'Known problems')"))
 
 
 def test_killed_companion_loiters_within_the_failsafe_time_and_is_guided_again(runs):
@@ -117,6 +119,21 @@ def test_killed_autopilot_is_named_by_the_world_and_others_treat_it_as_stale(run
     after = [json.loads(m.data)["stale_neighbours"] for _, ch, m in read_messages(res.mcap)
              if ch.topic == "/uav0/dmpc" and m.log_time / 1e9 > f["start_s"] + 3.0]
     assert after and min(after) >= 1, after[:5]
+
+
+def test_dead_aircraft_circle_stops_growing_and_the_others_plan_normally(runs):
+    # DMPC_STALE_CAP_S (20 s) after its last plan, the dead aircraft's circle is held (a fixed
+    # region, autopilot/dmpc/reference.py): the others' layer 1 no longer falls back at every
+    # step as it did while the circle grew by V_max per second (122 / 125 fallbacks before).
+    res = runs["process"]
+    f = _fault(res, "kill_autopilot")
+    for u in (0, 1):
+        log = (res.out_dir / "logs" / f"companion{u}.log").read_text()
+        assert "held at DMPC_STALE_CAP_S" in log and "'uav2'" in log, u
+        wp = [json.loads(m.data)["waypoint_status"] for _, ch, m in read_messages(res.mcap)
+              if ch.topic == f"/uav{u}/dmpc" and m.log_time / 1e9 > f["start_s"] + 30.0]
+        assert len(wp) > 20, (u, len(wp))
+        assert sum(s.startswith("FALLBACK") for s in wp) <= 0.1 * len(wp), (u, wp)
 
 
 def test_router_restart_reconnects_the_swarm(runs):
@@ -153,10 +170,12 @@ def test_gps_loss_loiters_after_fs_gps_t_and_is_guided_again(runs):
     assert f["guided_again_s"] is not None and f["guided_again_s"] >= f["start_s"] + 30.0, f
 
 
-@REJOIN
 def test_follower_rejoins_after_the_gps_outage(runs):
-    f = _fault(runs["sensor"], "gps_loss")
+    res = runs["sensor"]
+    f = _fault(res, "gps_loss")
+    # Within 10 % of l of its slot again after GUIDED, before the run's end.
     assert f["rejoined_s"] is not None, f
+    assert f["guided_again_s"] < f["rejoined_s"] < res.summary["sim_time_s"], f
 
 
 @pytest.mark.parametrize("kind", ["imu_bias", "gust"])
