@@ -340,7 +340,8 @@ def _run_companion(args: argparse.Namespace) -> int:
 
         link.codec.attach_signing(Signing.from_file(Path(args.signing_key)))
     bus = SwarmBus(args.swarm, i, connect=args.zenoh_connect or [DEFAULT_ROUTER],
-                   config_file=args.zenoh_config)
+                   config_file=args.zenoh_config,
+                   fault_keys=bool(int(params["CMP_FAULT_KEYS"])))
     comp = Companion(i, params, mission, link, bus)
     on_stop_signals(comp.stop)
     if args.ready_file:

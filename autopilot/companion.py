@@ -30,6 +30,9 @@ log = logging.getLogger("aeroswarm.companion")
 PROCESS_PARAMS = (
     Param("CMP_ALT_M", 300.0, "m", 10.0, 5000.0,
           "Altitude above the origin the companion asks its autopilot to hold (planar guidance)."),
+    Param("CMP_FAULT_KEYS", 0, "", 0, 1,
+          "1: obey the fault-injection layer's Zenoh keys (link cuts, aeroswarm chaos); "
+          "0: ignore them (flight).", int),
 )
 
 PARAMS = ParamTable("companion", [*DMPC_PARAMS, *PROCESS_PARAMS])

@@ -4,7 +4,9 @@ Key space (documented in docs/zenoh.md), for a swarm named ``S``:
 
 - ``aeroswarm/S/uav/<id>/plan``: :class:`~autopilot.msg.dmpc.NeighbourPlan`, every outer step;
 - ``aeroswarm/S/alive/<id>``: a Zenoh liveliness token held while the companion runs;
-- ``aeroswarm/S/cmd/<topic>``: commands from the ground (goal, formation, obstacles), JSON.
+- ``aeroswarm/S/cmd/<topic>``: commands from the ground (goal, formation, obstacles), JSON;
+- ``aeroswarm/S/fault/link_cut``: the fault-injection layer's link cuts (gcs/chaos.py), JSON
+  ``{"a": i, "b": j, "cut": true|false}``; heard only by a bus made with ``fault_keys=True``.
 
 Payloads are the JSON wire form of :mod:`autopilot.msg.wire`; a payload that does not decode is
 counted and dropped, never raised into the caller.
@@ -12,6 +14,7 @@ counted and dropped, never raised into the caller.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import threading
@@ -47,6 +50,10 @@ def status_key(swarm: str, uav_id: int | str) -> str:
 
 def cmd_key(swarm: str, topic: str) -> str:
     return f"aeroswarm/{swarm}/cmd/{topic}"
+
+
+def fault_key(swarm: str, name: str) -> str:
+    return f"aeroswarm/{swarm}/fault/{name}"
 
 
 def make_config(mode: str, connect: Sequence[str] = (), listen: Sequence[str] = (),
@@ -93,6 +100,8 @@ class BusStats:
     published: int = 0
     last_error: str = ""
     by_uav: dict[int, int] = field(default_factory=dict)
+    cut_dropped: int = 0
+    """Plans dropped because the fault layer cut the link to their sender."""
 
 
 class SwarmBus:
@@ -101,7 +110,8 @@ class SwarmBus:
     def __init__(self, swarm: str, uav_id: int, *, mode: str = "client",
                  connect: Sequence[str] = (DEFAULT_ROUTER,), listen: Sequence[str] = (),
                  config_file: str | None = None,
-                 on_plan: Callable[[NeighbourPlan], None] | None = None) -> None:
+                 on_plan: Callable[[NeighbourPlan], None] | None = None,
+                 fault_keys: bool = False) -> None:
         self.swarm = swarm
         self.uav_id = uav_id
         self.stats = BusStats()
@@ -115,6 +125,8 @@ class SwarmBus:
         """Each neighbour's last few plans: a step plans with the previous step's, even when a
         faster neighbour has already published the current one (determinism)."""
         self._alive: set[int] = set()
+        self._cut: set[int] = set()
+        """Peers whose link the fault layer cut: their plans and token are not seen."""
         self._commands: list[tuple[str, bytes]] = []
         self.session = zenoh.open(make_config(mode, connect, listen, config_file))
         self._pub = self.session.declare_publisher(plan_key(swarm, uav_id))
@@ -125,6 +137,11 @@ class SwarmBus:
         self._live_sub = self.session.liveliness().declare_subscriber(
             alive_key(swarm, "*"), self._on_alive, history=True
         )
+        # Only for fault injection (aeroswarm chaos): a link cut is a filter at the receiver,
+        # as a partition between two aircraft would look to each of them.
+        self._fault_sub = (self.session.declare_subscriber(fault_key(swarm, "link_cut"),
+                                                           self._on_link_cut)
+                           if fault_keys else None)
 
     # -- callbacks, on Zenoh's threads ------------------------------------------------------
     def _on_plan(self, sample: Any) -> None:
@@ -137,6 +154,9 @@ class SwarmBus:
             log.warning("dropped a plan on %s: %s", sample.key_expr, exc)
             return
         with self._cond:
+            if plan.uav_id in self._cut:
+                self.stats.cut_dropped += 1
+                return
             self.stats.received += 1
             self.stats.by_uav[plan.uav_id] = self.stats.by_uav.get(plan.uav_id, 0) + 1
             if plan.uav_id != self.uav_id:
@@ -155,6 +175,29 @@ class SwarmBus:
         topic = str(sample.key_expr).rsplit("/cmd/", 1)[-1]
         with self._lock:
             self._commands.append((topic, bytes(sample.payload.to_bytes())))
+
+    def _on_link_cut(self, sample: Any) -> None:
+        try:
+            d = json.loads(bytes(sample.payload.to_bytes()))
+            a, b, cut = int(d["a"]), int(d["b"]), bool(d["cut"])
+        except (ValueError, KeyError, TypeError) as exc:
+            with self._lock:
+                self.stats.bad_payloads += 1
+                self.stats.last_error = f"link_cut: {exc!r}"
+            log.warning("dropped a link_cut command: %r", exc)
+            return
+        if self.uav_id not in (a, b) or a == b:
+            return
+        peer = b if a == self.uav_id else a
+        with self._cond:
+            if cut:
+                self._cut.add(peer)
+                # What we had from it stays (its last plan, planned around as stale).
+            else:
+                self._cut.discard(peer)
+            self._cond.notify_all()
+        log.warning("uav %d: link to uav %d %s by the fault layer", self.uav_id, peer,
+                    "cut" if cut else "restored")
 
     def _on_alive(self, sample: Any) -> None:
         try:
@@ -191,9 +234,9 @@ class SwarmBus:
             return out
 
     def alive(self) -> set[int]:
-        """Aircraft whose liveliness token is present (this one included)."""
+        """Aircraft whose liveliness token is present (this one included), less the cut ones."""
         with self._lock:
-            return set(self._alive)
+            return self._alive - self._cut
 
     def take_commands(self) -> list[tuple[str, bytes]]:
         with self._lock:
@@ -212,7 +255,7 @@ class SwarmBus:
         """
 
         def done() -> bool:
-            live = self._alive - {self.uav_id}
+            live = self._alive - self._cut - {self.uav_id}
             if ready is not None:
                 return ready(self._plans, live)
             return all(u in self._plans and self._plans[u].time_s >= min_time_s for u in live)
@@ -236,7 +279,9 @@ class SwarmBus:
 
     def close(self) -> None:
         for obj in (self._live_sub, self._token, self._cmd_sub, self._sub, self._pub,
-                    self._status_pub):
+                    self._status_pub, self._fault_sub):
+            if obj is None:
+                continue
             try:
                 obj.undeclare()
             except Exception:  # noqa: BLE001 - closing best-effort; the session close follows
@@ -249,6 +294,16 @@ def publish_command(session_cfg: Any, swarm: str, topic: str, payload: bytes) ->
     s = zenoh.open(session_cfg)
     try:
         s.put(cmd_key(swarm, topic), payload)
+    finally:
+        s.close()
+
+
+def publish_link_cut(connect: Sequence[str], swarm: str, a: int, b: int, cut: bool) -> None:
+    """Cut (or restore) the link between aircraft ``a`` and ``b`` for buses made with
+    ``fault_keys=True`` (the fault-injection layer, gcs/chaos.py)."""
+    s = zenoh.open(make_config("client", connect))
+    try:
+        s.put(fault_key(swarm, "link_cut"), json.dumps({"a": a, "b": b, "cut": cut}).encode())
     finally:
         s.close()
 

@@ -50,8 +50,9 @@ CHAOS_AP_PARAMS = {"AP_CMP_WAIT_S": 4.0}
 """A killed companion stalls the lockstep this long (wall) before its autopilot goes on alone.
 It must exceed DMPC_NBR_WAIT_S plus a planning step: a companion that waits for a silent
 neighbour must still answer its autopilot in time (docs/reliability.md)."""
-CHAOS_CMP_PARAMS = {"DMPC_NBR_WAIT_S": 1.5}
-"""A silent neighbour is waited for this long (wall) before it is planned around as stale."""
+CHAOS_CMP_PARAMS = {"DMPC_NBR_WAIT_S": 1.5, "CMP_FAULT_KEYS": 1}
+"""A silent neighbour is waited for this long (wall) before it is planned around as stale; the
+companions obey the fault layer's link cuts (autopilot/swarm_bus.py, ``fault/link_cut``)."""
 REENGAGE_KINDS = ("gps_loss", "mavlink_flood", "nan_setpoints", "kill_router")
 """After these end, the operator switches every aircraft still flying but not in GUIDED back."""
 
@@ -188,6 +189,11 @@ class ChaosLauncher(Launcher):
             th = threading.Thread(target=self._flood, args=(f, rate, gcs, ev), daemon=True)
             th.start()
             return [th]
+        if f.kind == "link_cut":
+            self._link_cut(f, True, t)
+            ev["peer"] = f.peer
+            later.append((f.time_s + f.duration_s, "restore", f))
+            return []
         self.chaos.errors.append(f"{f.kind}: not implemented by the chaos layer")
         return []
 
@@ -202,6 +208,12 @@ class ChaosLauncher(Launcher):
                                             "time_s": t, "was": a.mode, "result": r.result})
                 log.warning("chaos: t = %.1f s: aircraft %d back to GUIDED after %s: %s", t,
                             sysid - 1, f.kind, r.result)
+            return
+        if what == "restore":
+            self._link_cut(f, False, t)
+            ev = next(e for e in self.chaos.injected if e["kind"] == "link_cut"
+                      and e["aircraft"] == f.aircraft and "restored_s" not in e)
+            ev["restored_s"] = t
             return
         name = {"kill_companion": f"companion{f.aircraft}", "kill_router": "router"}[f.kind]
         old = [p for p in self.procs if p.name == name][-1]
@@ -218,6 +230,15 @@ class ChaosLauncher(Launcher):
             # On its own thread, so that the schedule goes on meanwhile.
             threading.Thread(target=self._guided_after_restart, args=(f, ready, gcs, ev),
                              daemon=True).start()
+
+    def _link_cut(self, f: FaultSpec, cut: bool, t: float) -> None:
+        """Both ends drop each other's plans and token (a Zenoh-level partition of the pair)."""
+        from autopilot.swarm_bus import publish_link_cut
+
+        publish_link_cut([f"tcp/127.0.0.1:{self.ports.router}"], self.swarm, f.aircraft, f.peer,
+                         cut)
+        log.warning("chaos: t = %.1f s: link %d-%d %s", t, f.aircraft, f.peer,
+                    "cut" if cut else "restored")
 
     def _guided_after_restart(self, f: FaultSpec, ready: Path, gcs: Any,
                               ev: dict[str, Any]) -> None:

@@ -1,8 +1,8 @@
 """The fault-injection suite on real processes: two ``aeroswarm chaos`` runs of
 scenarios/chaos.toml (short.toml with the goal 4.5 km away, so that a follower a failsafe took
-out of the formation has time to come back) side by side, one with process and link faults, one with sensor and wind
-faults, each fault at its own time; every assertion reads the run's summary.json (its ``faults``
-section, from the MCAP) or the MCAP itself.
+out of the formation has time to come back) side by side, one with process and link faults,
+one with sensor and wind faults, each fault at its own time; every assertion reads the run's
+summary.json (its ``faults`` section, from the MCAP) or the MCAP itself.
 
 The recorder's own SIGKILL / SIGTERM cases are tests/integration/test_recorder.py
 (test_sigkill_leaves_a_file_readable_up_to_its_last_chunk,
@@ -134,6 +134,25 @@ def test_dead_aircraft_circle_stops_growing_and_the_others_plan_normally(runs):
               if ch.topic == f"/uav{u}/dmpc" and m.log_time / 1e9 > f["start_s"] + 30.0]
         assert len(wp) > 20, (u, len(wp))
         assert sum(s.startswith("FALLBACK") for s in wp) <= 0.1 * len(wp), (u, wp)
+
+
+def test_cut_link_is_planned_around_as_stale_without_a_separation_violation(runs):
+    res = runs["process"]
+    f = _fault(res, "link_cut")
+    assert f["injected"] and not f["during"]["violation"], f
+    for u, peer in ((0, 1), (1, 0)):
+        log = (res.out_dir / "logs" / f"companion{u}.log").read_text()
+        assert f"link to uav {peer} cut by the fault layer" in log, u
+        assert f"link to uav {peer} restored by the fault layer" in log, u
+    # The leader plans around follower 1 as a stale neighbour (with dead aircraft 2) while the
+    # link is cut, and hears it again afterwards.
+    st = [(m.log_time / 1e9, json.loads(m.data)["stale_neighbours"])
+          for _, ch, m in read_messages(res.mcap) if ch.topic == "/uav0/dmpc"]
+    t0, t1 = f["start_s"], f["start_s"] + f["duration_s"]
+    during = [n for t, n in st if t0 + 3.0 < t < t1]
+    after = [n for t, n in st if t1 + 5.0 < t < t1 + 15.0]
+    assert during and min(during) == 2, during
+    assert after and max(after) == 1, after
 
 
 def test_router_restart_reconnects_the_swarm(runs):

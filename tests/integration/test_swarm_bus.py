@@ -7,7 +7,7 @@ import time
 import zenoh
 
 from autopilot.msg.dmpc import NeighbourPlan
-from autopilot.swarm_bus import SwarmBus, make_config, plan_key
+from autopilot.swarm_bus import SwarmBus, make_config, plan_key, publish_link_cut
 
 
 def plan(uav: int, t: float) -> NeighbourPlan:
@@ -101,3 +101,37 @@ def test_a_signal_ends_a_wait_for_a_silent_neighbour_at_once(router):
         signal.signal(signal.SIGALRM, old)
         a.close()
         b.close()
+
+
+def test_a_link_cut_hides_the_pair_from_each_other_until_restored(router):
+    # The fault layer's Zenoh-level link cut (aeroswarm chaos, link_cut): obeyed only by buses
+    # made with fault_keys=True; the cut pair drop each other's plans and token, others don't.
+    buses = [SwarmBus("t6", i, connect=[router], fault_keys=i < 2) for i in range(3)]
+    plain = SwarmBus("t6", 3, connect=[router])
+    try:
+        assert buses[0].wait_for_plans(0.0, 5.0, ready=lambda p, live: len(live) == 3)
+        publish_link_cut([router], "t6", 1, 0, True)
+        assert buses[0].wait_for_plans(0.0, 5.0, ready=lambda p, live: 1 not in live)
+        assert buses[1].wait_for_plans(0.0, 5.0, ready=lambda p, live: 0 not in live)
+        for b in (*buses, plain):
+            b.publish(plan(b.uav_id, 1.0))
+        # Every live, uncut neighbour's plan arrives; the cut one's is dropped and counted.
+        assert buses[0].wait_for_plans(1.0, 5.0)
+        assert buses[2].wait_for_plans(1.0, 5.0)
+        time.sleep(0.3)
+        assert set(buses[0].neighbours()) == {2, 3} and set(buses[1].neighbours()) == {2, 3}
+        assert buses[0].stats.cut_dropped == 1 and buses[1].stats.cut_dropped == 1
+        assert set(buses[2].neighbours()) == {0, 1, 3}
+        assert buses[0].alive() == {0, 2, 3} and buses[2].alive() == {0, 1, 2, 3}
+        # A bus without fault keys ignores the cut.
+        publish_link_cut([router], "t6", 3, 2, True)
+        time.sleep(0.3)
+        assert set(plain.neighbours()) == {0, 1, 2}
+        publish_link_cut([router], "t6", 0, 1, False)
+        assert buses[0].wait_for_plans(0.0, 5.0, ready=lambda p, live: 1 in live)
+        buses[1].publish(plan(1, 2.0))
+        assert buses[0].wait_for_plans(0.0, 5.0, ready=lambda p, live: 1 in p
+                                       and p[1].time_s == 2.0)
+    finally:
+        for b in (*buses, plain):
+            b.close()
