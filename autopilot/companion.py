@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from autopilot.commander import Mode
 from autopilot.dmpc.planner import PARAMS as DMPC_PARAMS
 from autopilot.dmpc.planner import DmpcPlanner
 from autopilot.mavlink.companion_link import CompanionLink
@@ -79,6 +80,10 @@ class Companion:
         """Live neighbours not waited for, since their plans stopped (see _await_neighbours)."""
         self._capped: tuple[str, ...] = ()
         """Lost neighbours whose circle is held at DMPC_STALE_CAP_S (logged when it changes)."""
+        self._off_plan = False
+        """The autopilot was seen armed in a mode other than GUIDED (a failsafe, the operator):
+        re-initialise the window when it is back in GUIDED (see _check_reengaged)."""
+        self.reengagements = 0
 
     def stop(self) -> None:
         self._stop = True
@@ -103,7 +108,9 @@ class Companion:
                     last_req = now
                 sel.select(0.1)
                 self._apply_commands()
-                for st in self.link.poll():
+                states = self.link.poll()
+                self._observe_mode()
+                for st in states:
                     self.on_state(st)
         finally:
             sel.close()
@@ -153,7 +160,12 @@ class Companion:
             # before anyone reached this step; wait until they are here (determinism).
             min_t = t_s - self.tau_us / 1e6 - 1e-6
             self._await_neighbours(min_t)
+            if self._stop:
+                # SIGTERM ended the wait: drop the step rather than plan it on whatever had
+                # arrived (what a stopping run records must not depend on when the signal came).
+                return
         neighbours, stale = self._neighbours(t_s)
+        self._check_reengaged(t_s, x, neighbours)
         step = self.planner.step(t_s, x, goal_ne_m=self.mission.goal_ne_m,
                                  neighbours=neighbours, obstacles=self.mission.obstacles,
                                  formation=self.mission.formation, stale=stale)
@@ -170,6 +182,33 @@ class Companion:
         self.stats.steps += 1
         self.stats.step_ms.append(step.status.step_s * 1e3)
         self._next_us = st.time_us + self.tau_us - 1000
+
+    def _check_reengaged(self, t_s: float, x: tuple[float, float, float, float],
+                         neighbours: list[NeighbourPlan]) -> None:
+        """Re-initialise the planner's window when the autopilot is back in GUIDED after being
+        armed in another mode: the window ran on (or, for a restarted companion, started
+        straight ahead) while the aircraft loitered, so it no longer starts at the aircraft.
+
+        A normal start (disarmed, then armed straight into GUIDED by AP_SITL_GUIDED_S or a GCS)
+        never sets the flag, so a run without failsafes plans exactly as before.
+        """
+        self._observe_mode()
+        if self.link.mode != int(Mode.GUIDED) or not self._off_plan or self.planner is None:
+            return
+        self._off_plan = False
+        target = self.planner.target(self.mission.goal_ne_m, neighbours, self.mission.formation)
+        if self.planner.reinitialise(x, target):
+            self.reengagements += 1
+            log.info("companion %d: t = %.1f s: GUIDED again; reference window re-initialised "
+                     "from the aircraft's state towards %s", self.instance, t_s,
+                     "nothing" if target is None else
+                     f"({target[0][0]:.0f}, {target[0][1]:.0f}) m")
+
+    def _observe_mode(self) -> None:
+        # Called after every read, not only at outer steps: a restarted companion may get its
+        # first state only once its aircraft is GUIDED again, after LOITER heartbeats.
+        if self.link.mode is not None and self.link.mode != int(Mode.GUIDED) and self.link.armed:
+            self._off_plan = True
 
     def _await_neighbours(self, min_t: float) -> None:
         """Wait for every live neighbour's previous plan, except those left behind.
@@ -191,6 +230,8 @@ class Companion:
             return True
 
         if not self.bus.wait_for_plans(min_t, float(self.params["DMPC_NBR_WAIT_S"]), ready):
+            if self._stop:
+                return
             self.stats.neighbour_timeouts += 1
             late = {u for u, p in self.bus.neighbours().items() if p.time_s < min_t}
             late |= self.bus.alive() - {self.instance} - set(self.bus.neighbours())

@@ -325,6 +325,10 @@ class AutopilotProcess:
                 second = self.now_us // 1_000_000  # one per whole simulated second
                 if second <= self._hb_fwd_s:
                     continue
+                if self.ap.server.setpoint_boot_ms.get("companion", -1) < 0:
+                    # Until the companion's first answer it heartbeats on the wall clock, and
+                    # whether one lands before the first outer step is scheduling chance.
+                    continue
                 self._hb_fwd_s = second
             out.append((ln, b))
         return out
