@@ -81,9 +81,10 @@ class Companion:
         self._capped: tuple[str, ...] = ()
         """Lost neighbours whose circle is held at DMPC_STALE_CAP_S (logged when it changes)."""
         self._off_plan = False
-        """The autopilot was seen armed in a mode other than GUIDED (a failsafe, the operator):
-        re-initialise the window when it is back in GUIDED (see _check_reengaged)."""
+        """Started mid-flight: re-initialise the window once GUIDED (see _check_reengaged)."""
         self.reengagements = 0
+        self._heard_disarmed = False
+        """A disarmed HEARTBEAT was heard: this companion was there before the flight."""
 
     def stop(self) -> None:
         self._stop = True
@@ -155,6 +156,9 @@ class Companion:
             self.planner = DmpcPlanner(self.instance, dict(self.params.items()), x,
                                        clock=time.perf_counter)
             self._first_step_us = st.time_us
+            # No disarmed heartbeat heard before the first state: maybe started mid-flight;
+            # re-initialise at the first step its autopilot reports armed in GUIDED.
+            self._off_plan = self._off_plan or not self._heard_disarmed
         else:
             # Lockstep with the neighbours: their plans of the previous step were all sent
             # before anyone reached this step; wait until they are here (determinism).
@@ -185,30 +189,36 @@ class Companion:
 
     def _check_reengaged(self, t_s: float, x: tuple[float, float, float, float],
                          neighbours: list[NeighbourPlan]) -> None:
-        """Re-initialise the planner's window when the autopilot is back in GUIDED after being
-        armed in another mode: the window ran on (or, for a restarted companion, started
-        straight ahead) while the aircraft loitered, so it no longer starts at the aircraft.
+        """After a start mid-flight (a restarted companion), re-initialise the planner's window
+        (DmpcPlanner.reinitialise) at the first outer step its autopilot reports armed in
+        GUIDED and a target (the slot behind the leader's plan, or the goal) is known: the
+        first window runs straight ahead, wherever the loitering aircraft happened to point.
 
-        A normal start (disarmed, then armed straight into GUIDED by AP_SITL_GUIDED_S or a GCS)
-        never sets the flag, so a run without failsafes plans exactly as before.
+        A normal start never triggers it: the companion hears its autopilot disarmed before it
+        is armed into GUIDED (AP_SITL_GUIDED_S or a GCS), so such a run plans exactly as
+        before. A failsafe's re-engagement does not either: its window ran on along the plan,
+        which brings the aircraft back sooner than one started from the loitering aircraft
+        (measured, docs/dmpc.md "Re-initialisation"); ``DMPC_REINIT_M`` covers it if wanted.
         """
         self._observe_mode()
-        if self.link.mode != int(Mode.GUIDED) or not self._off_plan or self.planner is None:
+        if not (self._off_plan and self.link.armed and self.link.mode == int(Mode.GUIDED)
+                and self.planner is not None):
             return
-        self._off_plan = False
         target = self.planner.target(self.mission.goal_ne_m, neighbours, self.mission.formation)
-        if self.planner.reinitialise(x, target):
-            self.reengagements += 1
-            log.info("companion %d: t = %.1f s: GUIDED again; reference window re-initialised "
-                     "from the aircraft's state towards %s", self.instance, t_s,
-                     "nothing" if target is None else
-                     f"({target[0][0]:.0f}, {target[0][1]:.0f}) m")
+        if target is None or not self.planner.reinitialise(x, target):
+            return  # no leader plan yet: try again at the next step
+        self._off_plan = False
+        self.reengagements += 1
+        log.info("companion %d: t = %.1f s: started mid-flight, now GUIDED; reference window "
+                 "re-initialised from the aircraft's state towards (%.0f, %.0f) m",
+                 self.instance, t_s, target[0][0], target[0][1])
 
     def _observe_mode(self) -> None:
-        # Called after every read, not only at outer steps: a restarted companion may get its
-        # first state only once its aircraft is GUIDED again, after LOITER heartbeats.
-        if self.link.mode is not None and self.link.mode != int(Mode.GUIDED) and self.link.armed:
-            self._off_plan = True
+        # After every read, not only at outer steps: a restarted companion may get its first
+        # state only once its aircraft is GUIDED again.
+        if self.link.mode is not None and not self.link.armed:
+            self._off_plan = False  # on the ground: the first engagement is a normal start
+            self._heard_disarmed = True
 
     def _await_neighbours(self, min_t: float) -> None:
         """Wait for every live neighbour's previous plan, except those left behind.

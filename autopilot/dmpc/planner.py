@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from autopilot.dmpc import geometry as geo
 from autopilot.dmpc import mpc as mpc_mod
 from autopilot.dmpc import reference as ref_mod
 from autopilot.dmpc.mpc import DMPCConfig, MPCResult, TubeMPC
@@ -26,6 +27,11 @@ from autopilot.params import Param
 PLANNER_PARAMS = (
     Param("DMPC_NBR_WAIT_S", 10.0, "s", 0.0, 60.0,
           "Wall time a companion waits for its neighbours' plans of the previous step (lockstep)"),
+    Param("DMPC_REINIT_M", 0.0, "m", 0.0, 1e5,
+          "Re-initialise the reference window from the aircraft's state, turning towards its "
+          "target, when the aircraft is further than this from the window's first point (it "
+          "was off the plan, e.g. loitering); 0 = never (the default: docs/dmpc.md, "
+          "'Re-initialisation', says why)"),
 )
 
 PARAMS: tuple[Param, ...] = (*mpc_mod.ALL_PARAMS, *ref_mod.PARAMS, *PLANNER_PARAMS)
@@ -86,6 +92,9 @@ class DmpcPlanner:
         self.sref = StateReference(self.mpc.model, self.cfg.reference, x_ref0)
         self._clock = clock
         self.steps = 0
+        self.reinit_m = float(v["DMPC_REINIT_M"])
+        self.reinits = 0
+        """Times the window was re-initialised (:meth:`reinitialise`)."""
 
     @property
     def delta_m(self) -> float:
@@ -96,12 +105,96 @@ class DmpcPlanner:
     def fallbacks(self) -> int:
         return self.gen.fallback_count + self.mpc.fallback_count
 
+    def turn_per_step_rad(self, speed_m_s: float) -> float:
+        """The heading change per outer step of a re-initialised window at ``speed_m_s``.
+
+        The smaller of B's (``DMPC_PSI_DOT_MAX`` tau, (1c)) and the aircraft's input bound: an
+        arc's second difference ``2 v tau sin(d/2)`` (the reference's acceleration times
+        tau^2) within ``DMPC_A_MAX``; 10 % margin on both. At cruise speed B's is the smaller
+        (6.3 deg per step, a 300 m radius at 35 m/s). It is faster than layer 1 may turn on
+        its own (Z of (1d): ``DMPC_ZACC_FRAC`` of the tightened input bound, a ~920 m radius):
+        a turn at Z's rate takes an aircraft that faces away from its slot a kilometre out.
+        The MPC's nominal input (tightened bound) cannot follow it exactly, so it may fall
+        back for a step or two while the turn starts (docs/dmpc.md, "Re-initialisation").
+        """
+        s = min(1.0, self.cfg.a_max * self.tau / (2.0 * max(speed_m_s, 1e-3)))
+        return 0.9 * min(self.wcfg.max_turn_rad, 2.0 * math.asin(s))
+
+    def target(self, goal_ne_m: Sequence[float] | None, neighbours: Sequence[NeighbourPlan],
+               formation: Formation | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where this aircraft should head: its slot behind the leader's plan (position and
+        velocity), else the goal (at rest), else None."""
+        slot = formation.slot(self.uav_id) if formation is not None else None
+        leader = next((n for n in neighbours if formation is not None
+                       and n.uav_id == formation.leader_id), None)
+        if slot is not None and leader is not None and formation is not None \
+                and ref_mod._finite(leader.position_ne_m, leader.velocity_ne_m_s,
+                                    leader.planned_step_ne_m):
+            sn, se = leader.planned_step_ne_m
+            course = math.atan2(se, sn) if math.hypot(sn, se) > 1e-6 else 0.0
+            p = ref_mod.formation_point(np.array(leader.position_ne_m), slot.l_m,
+                                        slot.alpha_deg, formation.frame, course)
+            return np.asarray(p, float), np.array(leader.velocity_ne_m_s, dtype=float)
+        if goal_ne_m is not None and ref_mod._finite(tuple(float(g) for g in goal_ne_m)):
+            return np.asarray(goal_ne_m, dtype=float).reshape(2), np.zeros(2)
+        return None
+
+    def reinitialise(self, x_measured: Sequence[float] | np.ndarray,
+                     target: tuple[np.ndarray, np.ndarray] | None) -> bool:
+        """Restart the window z~(t..t+N-1) from the aircraft's measured state.
+
+        The window starts at the aircraft, along its present velocity, and turns towards the
+        target (position and velocity: a moving slot is aimed at where it will be) at
+        :meth:`turn_per_step_rad`, then runs straight at it: every point is in B of the two
+        before it and in Z, so the window is flyable, unlike the straight-ahead start of a
+        first step, which for an aircraft that was loitering may point anywhere. The reference
+        and MPC layers restart from the state too. Returns False (nothing changed) for a
+        non-finite state.
+        """
+        x = np.asarray(x_measured, dtype=float).reshape(4)
+        if not bool(np.isfinite(x).all()):
+            return False
+        z0 = np.array([x[0], x[2]])
+        vel = np.array([x[1], x[3]])
+        speed = float(np.hypot(*vel))
+        v = min(max(speed, self.wcfg.v_min_m_s), self.wcfg.v_max_m_s, self.mpc.v_max_tight)
+        if speed > 1.0:
+            h = math.atan2(vel[1], vel[0])
+        elif target is not None:
+            h = math.atan2(target[0][1] - z0[1], target[0][0] - z0[0])
+        else:
+            h = 0.0
+        d_turn = self.turn_per_step_rad(v)
+        pts = [z0]
+        for k in range(1, self.N):
+            if target is not None:
+                aim = target[0] + target[1] * (k * self.tau) - pts[-1]
+                if float(np.hypot(*aim)) > v * self.tau:
+                    want = math.atan2(aim[1], aim[0])
+                    h += max(-d_turn, min(d_turn, geo.wrap_pi(want - h)))
+            pts.append(pts[-1] + v * self.tau * geo.unit(h))
+        self.window = deque(pts, maxlen=self.N + 1)
+        self.gen.z_prev = self.window[-1].copy()
+        self.gen.z_prev2 = self.window[-2].copy() if self.N > 1 else z0 - v * self.tau * geo.unit(h)
+        h0 = math.atan2(*(self.window[1] - z0)[::-1]) if self.N > 1 else h
+        self.sref.reset(np.array([z0[0], v * math.cos(h0), z0[1], v * math.sin(h0)]))
+        self.mpc.reset()
+        self.reinits += 1
+        return True
+
     def step(self, t_s: float, x_measured: Sequence[float], *, goal_ne_m: Sequence[float] | None,
              neighbours: Sequence[NeighbourPlan], obstacles: Sequence[Obstacle],
              formation: Formation | None, stale: int = 0) -> PlannerStep:
-        """One outer step at time ``t_s``; never raises on bad numbers (fallbacks instead)."""
+        """One outer step at time ``t_s``; never raises on bad numbers (fallbacks instead).
+
+        An aircraft further than ``DMPC_REINIT_M`` from the window's first point (off the plan)
+        gets its window re-initialised first (:meth:`reinitialise`).
+        """
         t0 = self._clock() if self._clock else 0.0
         x = np.asarray(x_measured, dtype=float).reshape(4)
+        if self.reinit_m > 0.0 and bool(np.isfinite(x).all()) and float(np.hypot(
+                x[0] - self.window[0][0], x[2] - self.window[0][1])) > self.reinit_m:
+            self.reinitialise(x, self.target(goal_ne_m, neighbours, formation))
         region = self.mpc.reference_point_set(self.gen.z_prev, self.gen.z_prev2)
         wp = self.gen.step(t_s + self.N * self.tau,
                            goal_ne_m=None if goal_ne_m is None else np.asarray(goal_ne_m, float),

@@ -44,6 +44,10 @@ class CompanionLink:
         self.sock.setblocking(False)
         self.stats = CompanionLinkStats(statustext=[])
         self.interval_acked = False
+        self.mode: int | None = None
+        """The autopilot's custom_mode (ArduPlane numbering) from its last HEARTBEAT."""
+        self.armed = False
+        """MAV_MODE_FLAG_SAFETY_ARMED of its last HEARTBEAT."""
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -96,6 +100,11 @@ class CompanionLink:
                 elif kind == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
                     self.interval_acked = m.result == mavlink2.MAV_RESULT_ACCEPTED
                     self.stats.acks += 1
+                elif kind == "HEARTBEAT" and m.get_srcComponent() == AUTOPILOT_COMPID:
+                    # The mode tells the companion when its aircraft was taken off the plan
+                    # (a failsafe's LOITER) and handed back (GUIDED): autopilot/companion.py.
+                    self.mode = int(m.custom_mode)
+                    self.armed = bool(m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
                 elif kind == "STATUSTEXT" and self.stats.statustext is not None:
                     self.stats.statustext.append(str(m.text))
         return out

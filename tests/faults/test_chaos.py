@@ -86,10 +86,11 @@ def test_no_crash_no_lost_message_no_violation(runs, name):
 
 
 REJOIN = pytest.mark.xfail(strict=True, reason=(
-    "known: the restarted companion's planner starts its 20-step reference window straight "
-    "along the loitering aircraft's heading, often away from its slot, and the reference turns "
-    "at most a_Z tau / v per step (radius ~920 m): the follower ends up km behind its slot, "
-    "minutes from it at the ~10 m/s closing speed (docs/reliability.md, 'Known problems')"))
+    "known: the restarted companion now re-initialises its window towards the slot (checked "
+    "below), but the follower, 600-750 m out and often facing away at GUIDED, turns on the "
+    "MPC's ~580 m radius and closes at <= ~17 m/s; the later faults (router, dead aircraft 2's "
+    "held region, the 0-1 link cut) push it out again: 1.4-4 km at 240 s in every run so far "
+    "(docs/reliability.md, 'Known problems')"))
 
 
 def test_killed_companion_loiters_within_the_failsafe_time_and_is_guided_again(runs):
@@ -100,6 +101,16 @@ def test_killed_companion_loiters_within_the_failsafe_time_and_is_guided_again(r
     assert f["failsafe_s"] is not None and f["failsafe_s"] <= f["failsafe_limit_s"] + 0.5, f
     assert not f["to_faulted_aircraft"]["violation"], f["to_faulted_aircraft"]
     assert f["guided_again_s"] is not None and f["guided_again_s"] >= f["restarted_s"], f
+
+
+def test_restarted_companion_reinitialises_its_window_towards_the_slot(runs):
+    # Started mid-flight (no disarmed heartbeat heard), it re-initialises its window from the
+    # aircraft's state once GUIDED and a leader plan is in (autopilot/companion.py); the
+    # companions of a normal start never do.
+    out = runs["process"].out_dir / "logs"
+    assert "started mid-flight, now GUIDED; reference window re-initialised" in \
+        (out / "companion1.log").read_text()
+    assert "re-initialised" not in (out / "companion0.log").read_text()
 
 
 @REJOIN
