@@ -226,7 +226,7 @@ def markdown(res: dict[str, Any], prev: dict[str, Any] | None) -> str:
         d = res["decode_us"]
         lines += ["", f"Decoding one plan (`wire.decode`, JSON to the frozen dataclass) costs "
                   f"{d:.0f} us of CPU: a companion of a 100-aircraft swarm spends "
-                  f"{99 * d / 1e3:.0f} ms per outer step on its neighbours' plans, on top of "
+                  f"{99 * d / 1e3:.2f} ms per outer step on its neighbours' plans, on top of "
                   "the transport above."]
     m = res["mavlink"]
     pm = (prev or {}).get("mavlink")
