@@ -56,7 +56,7 @@ def lockstep(n: int, sim_s: float, base_port: int, repeats: int = 3) -> dict[str
 
 
 def run(quick: bool = False) -> dict[str, object]:
-    sizes = [1, 5, 20, 50]
+    sizes = [1, 5, 20, 50, 100]
     out: dict[str, object] = {"jsbsim_alone_steps_per_s": jsbsim_alone(5 if quick else 20)}
     out["lockstep"] = [
         lockstep(n, (5.0 if quick else 20.0) if n <= 5 else (2.0 if quick else 5.0), 31000 + 10 * i)
