@@ -384,6 +384,15 @@ def _run_router(args: argparse.Namespace) -> int:
 
 
 # -- run ----------------------------------------------------------------------------------------
+def _add_swarm_options(p: argparse.ArgumentParser, gcs_help: str) -> None:
+    """The options ``run`` and ``chaos`` share: they start the same swarm (gcs/launcher.py)."""
+    p.add_argument("--port-offset", type=int, default=0,
+                   help="add this to every port except the GCS port (run two swarms at once)")
+    p.add_argument("--gcs-port", type=int, default=14550, help=gcs_help)
+    p.add_argument("--duration", type=float, default=None, help="cap the simulated time (s)")
+    p.add_argument("--swarm", default="aeroswarm", help="the swarm's Zenoh key prefix")
+
+
 def _add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="fly a scenario: world, autopilots, companions, router, "
                                    "recorder, then the report")
@@ -392,12 +401,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/latest", help="directory for the MCAP, PNGs, summary")
     p.add_argument("--speed", type=float, default=0.0,
                    help="pace against the wall clock (1 = real time for a human at a GCS)")
-    p.add_argument("--port-offset", type=int, default=0,
-                   help="add this to every port except the GCS port (run two swarms at once)")
-    p.add_argument("--gcs-port", type=int, default=14550,
-                   help="where every autopilot sends GCS telemetry (QGroundControl's port)")
-    p.add_argument("--duration", type=float, default=None, help="cap the simulated time (s)")
-    p.add_argument("--swarm", default="aeroswarm", help="the swarm's Zenoh key prefix")
+    _add_swarm_options(p, "where every autopilot sends GCS telemetry (QGroundControl's port)")
     p.add_argument("--worlds", type=int, default=1,
                    help="split the airframes over this many world processes (one core each)")
     p.add_argument("--hosts", metavar="FILE",
@@ -464,12 +468,7 @@ def _add_chaos(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--faults", default=None, metavar="FILE",
                    help="a TOML file of [[faults]] tables to add (docs/scenarios.md)")
     p.add_argument("--out", default="runs/chaos", help="directory for the MCAP and summary")
-    p.add_argument("--port-offset", type=int, default=0,
-                   help="add this to every port except the GCS port")
-    p.add_argument("--gcs-port", type=int, default=14550,
-                   help="the GCS port; the fault layer listens there (it is the operator)")
-    p.add_argument("--duration", type=float, default=None, help="cap the simulated time (s)")
-    p.add_argument("--swarm", default="aeroswarm", help="the swarm's Zenoh key prefix")
+    _add_swarm_options(p, "the GCS port; the fault layer listens there (it is the operator)")
     p.set_defaults(func=_run_chaos)
 
 
