@@ -144,10 +144,24 @@ def avoidance_halfplane(
     c : float
         Offset; the new point must satisfy ``n . z >= c``.
     """
-    normals = _normals(int(edges), float(phase_rad))  # the polytope's, without a copy
-    offsets = normals @ np.asarray(centre, dtype=float) + float(radius)
-    k = select_edge(normals, offsets, z_prev)
-    return normals[k].copy(), float(offsets[k])
+    # (6) in plain floats (called for every hazard of every step): rho_k = n_k . (z_prev - c)
+    # - d, so the selected edge is the first maximiser of n_k . (z_prev - c), as np.argmax.
+    cx, cy = (float(v) for v in np.asarray(centre, dtype=float).reshape(2))
+    zx, zy = (float(v) for v in np.asarray(z_prev, dtype=float).reshape(2))
+    best_k, best = 0, -math.inf
+    normals = _normal_pairs(int(edges), float(phase_rad))
+    for k, (nx, ny) in enumerate(normals):
+        r = (nx * zx + ny * zy) - ((nx * cx + ny * cy) + radius)  # rho_k, first max kept
+        if r > best:
+            best_k, best = k, r
+    nx, ny = normals[best_k]
+    return np.array([nx, ny]), float((nx * cx + ny * cy) + radius)
+
+
+@functools.lru_cache(maxsize=64)
+def _normal_pairs(edges: int, phase_rad: float) -> tuple[tuple[float, float], ...]:
+    """:func:`_normals` as tuples of floats (the same numbers)."""
+    return tuple((float(a), float(b)) for a, b in _normals(edges, phase_rad).tolist())
 
 
 def performance_region(
@@ -181,38 +195,39 @@ def performance_region(
         label ``dir+``), direction limit at ``theta - max_turn`` (``dir-``), the tangent segment
         at ``d_min`` (``dmin``), the ``m`` chords (``chord0..``). Use :func:`region_labels`.
     """
-    p = np.asarray(p, dtype=float)
+    px, py = (float(v) for v in np.asarray(p, dtype=float).reshape(2))
     psi = min(max(float(max_turn_rad), 0.0), MAX_TURN_LIMIT_RAD)
     m = max(2, 2 * math.ceil(chords / 2))
-    rows: list[Array] = []
-    rhs: list[float] = []
+    # Plain floats, one array at the end: this runs every step.
     # Direction limits: the cross product of the limit direction with s keeps s on the inner
     # side. cross(a, s) = a_x s_y - a_y s_x = [-a_y, a_x] . s.
-    up = unit(theta_rad + psi)
-    um = unit(theta_rad - psi)
-    rows.append(np.array([-up[1], up[0]]))  # cross(u+, s) <= 0: s not beyond theta + psi
-    rhs.append(float(rows[-1] @ p))
-    rows.append(-np.array([-um[1], um[0]]))  # cross(u-, s) >= 0: s not beyond theta - psi
-    rhs.append(float(rows[-1] @ p))
-    # Tangent segment of the stall circle at the middle direction: s . u_theta >= d_min.
-    ut = unit(theta_rad)
-    rows.append(-ut)
-    rhs.append(float(-ut @ p - d_min))
+    upx, upy = math.cos(theta_rad + psi), math.sin(theta_rad + psi)
+    umx, umy = math.cos(theta_rad - psi), math.sin(theta_rad - psi)
+    utx, uty = math.cos(theta_rad), math.sin(theta_rad)
+    rows = [(-upy, upx), (umy, -umx),  # cross(u+, s) <= 0; cross(u-, s) >= 0
+            (-utx, -uty)]  # tangent of the stall circle at the middle: s . u_theta >= d_min
+    rhs = [-upy * px + upx * py, umy * px - umx * py, -utx * px - uty * py - d_min]
     # Chords between m + 1 vertices on the outer arc: normal at the chord's middle direction,
     # offset d_max cos(half chord angle) (inscribed polygon: every point within d_max).
     half = psi / m
+    reach = d_max * math.cos(half)
     for j in range(m):
         mid = theta_rad - psi + (2 * j + 1) * half
-        u = unit(mid)
-        rows.append(u)
-        rhs.append(float(u @ p + d_max * math.cos(half)))
-    return np.vstack(rows), np.asarray(rhs, dtype=float)
+        ux, uy = math.cos(mid), math.sin(mid)
+        rows.append((ux, uy))
+        rhs.append(ux * px + uy * py + reach)
+    return np.array(rows), np.array(rhs)
 
 
 def region_labels(chords: int) -> list[str]:
     """Row labels of :func:`performance_region` for a given chord count."""
+    return list(_region_labels(int(chords)))
+
+
+@functools.lru_cache(maxsize=16)
+def _region_labels(chords: int) -> tuple[str, ...]:
     m = max(2, 2 * math.ceil(chords / 2))
-    return ["1c:dir+", "1c:dir-", "1c:dmin"] + [f"1c:chord{j}" for j in range(m)]
+    return ("1c:dir+", "1c:dir-", "1c:dmin", *(f"1c:chord{j}" for j in range(m)))
 
 
 def region_vertices(H: Array, h: Array, tol: float = 1e-7) -> Array:

@@ -284,6 +284,8 @@ class TubeMPC:
             self.solver = solver
         self._build()
         self._plan: tuple[FloatArray, FloatArray] | None = None  # (x_hat, u_hat)
+        self._zset: tuple[FloatArray, int, FloatArray] | None = None
+        """(G, speed rows, constant part of g) of :meth:`reference_point_set`."""
         self._shifts = 0
         self.step_count = 0
         self.fallback_count = 0
@@ -380,6 +382,21 @@ class TubeMPC:
         self._lo0, self._hi0 = np.concatenate(lo), np.concatenate(hi)
         self._Sx, self._Su, self._Sm = np.vstack(sx), np.vstack(su), np.vstack(sm)
         self.constraint_labels: tuple[str, ...] = tuple(labels)
+        # The QP's data are affine (here linear) in [x; vec x~; vec u~]: one product per step
+        # gives [yoff; f; const] (:meth:`_terms` on unit inputs, so the same numbers).
+        nin = NX + (n + 1) * NX + n * NU
+        cols = []
+        for k in range(nin):
+            e = np.zeros(nin)
+            e[k] = 1.0
+            xr_k = e[NX:NX + (n + 1) * NX].reshape(n + 1, NX)
+            cols.append(np.concatenate(self._terms(e[:NX], xr_k, e[NX + (n + 1) * NX:]
+                                                   .reshape(n, NU))))
+        self._M = np.ascontiguousarray(np.column_stack(cols))
+        self._ny, self._nf = ny, self._H.shape[0]
+        # Read-only: the solver keeps its factorisation while it is handed the same objects.
+        for a in (self._H, self._Acon):
+            a.setflags(write=False)
 
     # -- the step -------------------------------------------------------------------------------
 
@@ -403,9 +420,11 @@ class TubeMPC:
                 f"{xa.shape}, {xra.shape}, {ura.shape}")
         return xa, xra, ura
 
-    def _problem(
+    def _terms(
         self, x: FloatArray, xr: FloatArray, ur: FloatArray
-    ) -> tuple[QPProblem, FloatArray]:
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(yoff, f, const)`` of the step: the offset of ``Y = Ly c + yoff``, the linear cost
+        and the shift of the bounds, from the definitions (``_M`` holds them as one matrix)."""
         A, B = self.model.A, self.model.B
         n = self.N
         r = (xr[:-1] @ A.T + ur @ B.T - xr[1:]).reshape(-1)  # model residual of the window
@@ -417,9 +436,17 @@ class TubeMPC:
         f = 2.0 * self._Ly.T @ (self._W @ yoff)
         const = self._Rm @ yoff + self._Sx @ xr.reshape(-1) + self._Su @ ur.reshape(-1) \
             + self._Sm @ dm
-        prob = QPProblem(H=self._H, f=f, A=self._Acon, lo=self._lo0 - const,
+        return yoff, f, const
+
+    def _problem(
+        self, x: FloatArray, xr: FloatArray, ur: FloatArray
+    ) -> tuple[QPProblem, FloatArray]:
+        y = self._M @ np.concatenate([x, xr.reshape(-1), ur.reshape(-1)])
+        ny, nf = self._ny, self._nf
+        const = y[ny + nf:]
+        prob = QPProblem(H=self._H, f=y[ny:ny + nf], A=self._Acon, lo=self._lo0 - const,
                          hi=self._hi0 - const)
-        return prob, yoff
+        return prob, y[:ny]
 
     def step(
         self, x_measured: ArrayLike, x_ref_window: ArrayLike, u_ref_window: ArrayLike
@@ -558,12 +585,17 @@ class TubeMPC:
         """
         zp = np.asarray(z_prev, dtype=float).reshape(2)
         zp2 = np.asarray(z_prev2, dtype=float).reshape(2)
-        tau = self.config.tau
-        gv = half_directions(self.config.v_facets)
-        gv = np.vstack([gv, -gv])
-        ga = self._Gu_full
-        a_ref = self.config.zacc_frac * self.a_max_tight
-        G = np.vstack([gv, ga])
-        g = np.concatenate([gv @ zp + self.v_max_tight * tau,
-                            ga @ (2.0 * zp - zp2) + a_ref * tau * tau])
-        return G, g
+        if self._zset is None:
+            tau = self.config.tau
+            gv = half_directions(self.config.v_facets)
+            gv = np.vstack([gv, -gv])
+            ga = self._Gu_full
+            a_ref = self.config.zacc_frac * self.a_max_tight
+            G = np.vstack([gv, ga])
+            G.setflags(write=False)  # handed out every step: shared, never changed
+            self._zset = (G, len(gv), np.concatenate([
+                np.full(len(gv), self.v_max_tight * tau), np.full(len(ga), a_ref * tau * tau)]))
+        G, nv, g0 = self._zset
+        # The speed rows act on z_prev, the acceleration rows on 2 z_prev - z_prev2.
+        g = G @ np.column_stack((zp, 2.0 * zp - zp2))
+        return G, np.concatenate((g[:nv, 0], g[nv:, 1])) + g0

@@ -220,16 +220,17 @@ class DmpcPlanner:
             if leader is not None and slot is not None and math.isfinite(pos[0]):
                 sn, se = leader.planned_step_ne_m
                 course = math.atan2(se, sn) if math.hypot(sn, se) > 1e-6 else 0.0
-                form_err = float(ref_mod.formation_error(
-                    np.array(pos), np.array(leader.position_ne_m), slot.l_m, slot.alpha_deg,
-                    formation.frame, course))
+                fx, fy = ref_mod.formation_point_xy(
+                    float(leader.position_ne_m[0]), float(leader.position_ne_m[1]), slot.l_m,
+                    slot.alpha_deg, formation.frame, course)
+                form_err = math.hypot(pos[0] - fx, pos[1] - fy)  # (21), as formation_error
         elapsed = (self._clock() - t0) if self._clock else 0.0
         status = DmpcStatus(
             uav_id=self.uav_id, time_s=t_s,
             position_ne_m=_finite2(pos), velocity_ne_m_s=_finite2(vel),
             reference_point_ne_m=(float(z[0][0]), float(z[0][1])),
             new_point_ne_m=(float(wp.point[0]), float(wp.point[1])),
-            planned_ne_m=tuple((float(r[0]), float(r[2])) for r in res.x_hat),
+            planned_ne_m=tuple(map(tuple, res.x_hat[:, (0, 2)].tolist())),
             accel_cmd_ne_m_s2=(float(u[0]), float(u[1])),
             tube_extent_m=self.tube_extent_m, delta_m=self.delta_m,
             waypoint_status=wp.status.name, mpc_status=res.status.name,

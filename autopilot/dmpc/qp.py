@@ -31,7 +31,7 @@ from __future__ import annotations
 import enum
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -79,21 +79,39 @@ class QPProblem:
 
     def is_finite(self) -> bool:
         """Data usable at all: H, f, A finite and no NaN bound (infinite bounds are fine)."""
-        return bool(
-            np.isfinite(self.H).all() and np.isfinite(self.f).all()
-            and np.isfinite(self.A).all()
-            and not np.isnan(self.lo).any() and not np.isnan(self.hi).any()
-        )
+        return bool(np.isfinite(self.H).all() and np.isfinite(self.A).all()
+                    and self.is_finite_vectors())
+
+    def is_finite_vectors(self) -> bool:
+        """:meth:`is_finite` for f and the bounds only (H and A known to be finite)."""
+        # One sum catches NaN or inf anywhere in f (inf - inf is NaN too).
+        return bool(math.isfinite(self.f.sum()) and not np.isnan(self.lo).any()
+                    and not np.isnan(self.hi).any())
 
     def violation(self, z: FloatArray) -> float:
         """Largest scaled constraint violation of ``z``."""
         if self.m == 0:
             return 0.0
         az = self.A @ z
+        if not math.isfinite(az.sum()):
+            return math.inf
         with np.errstate(invalid="ignore"):
-            v_hi = np.where(np.isfinite(self.hi), (az - self.hi) / (1.0 + np.abs(self.hi)), 0.0)
-            v_lo = np.where(np.isfinite(self.lo), (self.lo - az) / (1.0 + np.abs(self.lo)), 0.0)
-        return float(max(np.max(v_hi), np.max(v_lo), 0.0))
+            # An infinite bound gives NaN (inf/inf) here, which fmax passes over.
+            v = np.fmax((az - self.hi) / (1.0 + np.abs(self.hi)),
+                        (self.lo - az) / (1.0 + np.abs(self.lo)))
+        return float(np.fmax.reduce(v, initial=0.0))
+
+    def is_feasible(self, z: FloatArray, tol: float) -> bool:
+        """``violation(z) <= tol``, cheaper: a row's scaled violation is at most its plain one
+        (the scale ``1 + |bound|`` is at least 1), so the plain check settles most calls."""
+        if self.m == 0:
+            return True
+        az = self.A @ z
+        if not math.isfinite(az.sum()):
+            return False
+        if float(np.max(np.maximum(az - self.hi, self.lo - az))) <= tol:
+            return True
+        return self.violation(z) <= tol
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,7 +166,7 @@ def _finish(
     dt = clock() - t0
     if ok and x is not None:
         z = np.asarray(x, dtype=float).reshape(-1)
-        if z.shape == (problem.n,) and np.isfinite(z).all() and problem.violation(z) <= FEAS_TOL:
+        if z.shape == (problem.n,) and np.isfinite(z).all() and problem.is_feasible(z, FEAS_TOL):
             active: tuple[int, ...] = ()
             if lam is not None:
                 la = np.asarray(lam, dtype=float).reshape(-1)
@@ -188,17 +206,24 @@ class DaqpSolver:
         self._f: FloatArray | None = None
         self._bu: FloatArray | None = None
         self._bl: FloatArray | None = None
+        self._src: tuple[object, object] = (None, None)
+        """``(H, A)`` of the set-up when both were read-only (the MPC's own), else Nones:
+        the same objects again need neither comparing nor checking."""
 
     def _same_structure(self, p: QPProblem) -> bool:
-        return (self._model is not None and self._H is not None and self._A is not None
-                and self._H.shape == p.H.shape and self._A.shape == p.A.shape
+        if self._model is None or self._H is None or self._A is None:
+            return False
+        if p.H is self._src[0] and p.A is self._src[1]:
+            return True  # the very read-only arrays of the set-up: unchanged
+        return (self._H.shape == p.H.shape and self._A.shape == p.A.shape
                 and np.array_equal(self._H, p.H) and np.array_equal(self._A, p.A))
 
     def solve(self, problem: QPProblem) -> QPResult:
         import daqp
 
         t0 = self.clock()
-        if not problem.is_finite():
+        known = problem.H is self._src[0] and problem.A is self._src[1]
+        if not (problem.is_finite_vectors() if known else problem.is_finite()):
             return _bad_data(problem, self.name, t0, self.clock)
         bu = np.clip(problem.hi, -DAQP_INF, DAQP_INF)
         bl = np.clip(problem.lo, -DAQP_INF, DAQP_INF)
@@ -220,6 +245,8 @@ class DaqpSolver:
                     self._model.settings = dict(self.settings)
                 flag, _ = self._model.setup(self._H, self._f, self._A, self._bu, self._bl,
                                             np.zeros(problem.m, dtype=np.int32))
+                ro = not (problem.H.flags.writeable or problem.A.flags.writeable)
+                self._src = (problem.H, problem.A) if ro else (None, None)
             if flag < 0:
                 self.reset()
                 return _finish(problem, self.name, t0, self.clock, False, False, None, None,
@@ -329,7 +356,9 @@ class QpsolversSolver:
         G = np.vstack([problem.A[up], -problem.A[dn]])
         h = np.concatenate([problem.hi[up], -problem.lo[dn]])
         try:
-            qpp = qpsolvers.Problem(problem.H, problem.f, G, h)
+            # A copy of H: some back ends (daqp's Cython one) want writable buffers, and the
+            # MPC's H is read-only.
+            qpp = qpsolvers.Problem(np.array(problem.H), problem.f, G, h)
             sol = qpsolvers.solve_problem(qpp, solver=self.solver, **self.settings)
         except Exception as exc:
             return _finish(problem, self.name, t0, self.clock, False, False, None, None, None,
@@ -390,7 +419,6 @@ class PlanarSolver:
             return self._fail(t0, SolveStatus.FAILED, "exact2d: want two unknowns")
         (p00, p01a), (p10, p11) = problem.H.tolist()
         f0, f1 = problem.f.tolist()
-        p01 = 0.5 * (p01a + p10)
         # One-sided rows g . z <= h with the row of A they came from.
         rows: list[tuple[float, float, float, int]]
         if bool(np.isneginf(problem.lo).all()):  # the waypoint QP's form: G z <= h
@@ -406,21 +434,52 @@ class PlanarSolver:
                     rows.append((a0, a1, hi, k))
                 if lo > -math.inf:
                     rows.append((-a0, -a1, -lo, k))
-        # One sum catches any NaN or infinity (inf - inf is NaN); only a sum beyond 1e308 of
-        # finite rows would be refused wrongly, and is no waypoint problem.
-        if not math.isfinite(p00 + p01 + p11 + f0 + f1 + sum(
-                g0 + g1 + hh for g0, g1, hh, _ in rows)):
-            return self._fail(t0, SolveStatus.FAILED, "non-finite problem data")
+        return self.result(self.add_rows(self.begin((p00, 0.5 * (p01a + p10), p11), (f0, f1)),
+                                         rows), t0)
+
+    def solve_rows(self, H: tuple[float, float, float], f: tuple[float, float],
+                   rows: Sequence[tuple[float, float, float, int]]) -> QPResult:
+        """:meth:`solve` for data in plain floats: ``H = (p00, p01, p11)``, rows ``(g0, g1, h,
+        k)`` meaning ``g . z <= h``, ``k`` the index reported in ``active``. No arrays are
+        built (the waypoint QP's hot path); the same method underneath."""
+        t0 = self.clock()
+        return self.result(self.add_rows(self.begin(H, f), rows), t0)
+
+    def begin(self, H: tuple[float, float, float], f: tuple[float, float]) -> PlanarState:
+        """The optimum with no rows yet (the unconstrained minimiser), for :meth:`add_rows`."""
+        p00, p01, p11 = H
+        f0, f1 = f
+        if not math.isfinite(p00 + p01 + p11 + f0 + f1):
+            return PlanarState.failed(SolveStatus.FAILED, "non-finite problem data")
         det = p00 * p11 - p01 * p01
         if not (p00 > 0.0 and det > 1e-12 * p00 * p11):
-            return self._fail(t0, SolveStatus.FAILED,
-                              f"exact2d: H not positive definite (det {det:.3g})")
+            return PlanarState.failed(SolveStatus.FAILED,
+                                      f"exact2d: H not positive definite (det {det:.3g})")
         i00, i01, i11 = p11 / det, -p01 / det, p00 / det  # P^-1
         u0, u1 = -(i00 * f0 + i01 * f1), -(i01 * f0 + i11 * f1)
-        z0, z1 = u0, u1
-        line, clamp = -1, -1  # rows the present optimum lies on
-        tols = [PLANAR_TOL * (1.0 + abs(hh)) for _, _, hh, _ in rows]
-        for k, (g0, g1, hk, _) in enumerate(rows):
+        return PlanarState((p00, p01, p11, f0, f1, i00, i01, i11, u0, u1), u0, u1, -1, -1,
+                           (), (), (), None, "")
+
+    def add_rows(self, st: PlanarState, new: Sequence[tuple[float, float, float, int]]
+                 ) -> PlanarState:
+        """Seidel's method continued from ``st`` (the optimum of its rows) with the rows
+        ``new``: the optimum of all of them, exactly as if solved afresh in that order (the
+        method's state after a prefix of the rows is that prefix's optimum). So a step's
+        several QPs sharing their first rows (the slices of the turn look-ahead) solve those
+        once. ``st`` is not changed."""
+        if st.status is not None:
+            return st
+        # One sum catches any NaN or infinity (inf - inf is NaN); only a sum beyond 1e308 of
+        # finite rows would be refused wrongly, and is no waypoint problem.
+        if not math.isfinite(sum(g0 + g1 + hh for g0, g1, hh, _ in new)):
+            return PlanarState.failed(SolveStatus.FAILED, "non-finite problem data")
+        _, _, _, _, _, i00, i01, i11, u0, u1 = st.data
+        rows = st.rows + tuple(new)
+        tols = st.tols + tuple(PLANAR_TOL * (1.0 + abs(hh)) for _, _, hh, _ in new)
+        l1 = st.l1 + tuple(abs(g0) + abs(g1) for g0, g1, _, _ in new)  # the parallel test
+        z0, z1, line, clamp = st.z0, st.z1, st.line, st.clamp
+        for k in range(len(st.rows), len(rows)):
+            g0, g1, hk, _ = rows[k]
             r = g0 * z0 + g1 * z1 - hk
             if r <= tols[k]:
                 continue
@@ -428,7 +487,7 @@ class PlanarSolver:
             w0, w1 = i00 * g0 + i01 * g1, i01 * g0 + i11 * g1  # P^-1 g
             gpg = g0 * w0 + g1 * w1
             if not gpg > 0.0:  # a zero row violated: 0 <= h < 0
-                return self._fail(t0, SolveStatus.INFEASIBLE, "exact2d: zero row violated")
+                return PlanarState.failed(SolveStatus.INFEASIBLE, "exact2d: zero row violated")
             lam = (g0 * u0 + g1 * u1 - hk) / gpg
             c0, c1 = u0 - lam * w0, u1 - lam * w1
             d0, d1 = -g1, g0  # along line k
@@ -438,17 +497,18 @@ class PlanarSolver:
                 a0, a1, hj, _ = rows[j]
                 a = a0 * d0 + a1 * d1
                 b = hj - (a0 * c0 + a1 * c1) + tols[j]
-                if -eps * (abs(a0) + abs(a1)) <= a <= eps * (abs(a0) + abs(a1)):
+                lim = eps * l1[j]
+                if -lim <= a <= lim:
                     if b < 0.0:  # parallel to line k and excluding it
-                        return self._fail(t0, SolveStatus.INFEASIBLE,
-                                          "exact2d: no feasible point")
+                        return PlanarState.failed(SolveStatus.INFEASIBLE,
+                                                  "exact2d: no feasible point")
                 elif a > 0.0:  # a t <= b
                     if b / a < t_hi:
                         t_hi, j_hi = b / a, j
                 elif b / a > t_lo:  # a < 0: t >= b / a
                     t_lo, j_lo = b / a, j
             if t_lo > t_hi:
-                return self._fail(t0, SolveStatus.INFEASIBLE, "exact2d: no feasible point")
+                return PlanarState.failed(SolveStatus.INFEASIBLE, "exact2d: no feasible point")
             line = k
             if t_lo <= 0.0 <= t_hi:
                 z0, z1, clamp = c0, c1, -1
@@ -458,6 +518,14 @@ class PlanarSolver:
             a0, a1, hj, _ = rows[j]
             dd = g0 * a1 - g1 * a0
             z0, z1, clamp = (hk * a1 - hj * g1) / dd, (g0 * hj - a0 * hk) / dd, j
+        return PlanarState(st.data, z0, z1, line, clamp, rows, tols, l1, None, "")
+
+    def result(self, st: PlanarState, t0: float) -> QPResult:
+        """The :class:`QPResult` of a state (``t0``: when the solve began, by ``clock``)."""
+        if st.status is not None:
+            return self._fail(t0, st.status, st.message)
+        p00, p01, p11, f0, f1 = st.data[:5]
+        z0, z1, line, clamp, rows = st.z0, st.z1, st.line, st.clamp, st.rows
         act: tuple[tuple[int, float], ...] = ()
         e0, e1 = -(p00 * z0 + p01 * z1 + f0), -(p01 * z0 + p11 * z1 + f1)  # = sum lam g
         if line >= 0 and clamp >= 0:
@@ -468,20 +536,37 @@ class PlanarSolver:
         elif line >= 0:
             g0, g1, _, kl = rows[line]
             act = ((kl, (e0 * g0 + e1 * g1) / (g0 * g0 + g1 * g1)),)
-        return self._done(problem, t0, z0, z1, act, "optimal")
-
-    def _done(self, problem: QPProblem, t0: float, z0: float, z1: float,
-              act: tuple[tuple[int, float], ...], message: str) -> QPResult:
-        z = np.array([z0, z1])
         if not (math.isfinite(z0) and math.isfinite(z1)):
             return self._fail(t0, SolveStatus.FAILED, "exact2d: non-finite solution")
-        (p00, p01), (p10, p11) = problem.H.tolist()
-        f0, f1 = problem.f.tolist()
-        obj = 0.5 * (p00 * z0 * z0 + (p01 + p10) * z0 * z1 + p11 * z1 * z1) + f0 * z0 + f1 * z1
+        obj = 0.5 * (p00 * z0 * z0 + 2.0 * p01 * z0 * z1 + p11 * z1 * z1) + f0 * z0 + f1 * z1
         # Rows of A with a positive multiplier (a two-sided row appears once).
         active = tuple(sorted({k for k, la in act if la > 0.0}))
-        return QPResult(SolveStatus.OPTIMAL, z, obj, self.clock() - t0, len(act), active,
-                        self.name, message)
+        return QPResult(SolveStatus.OPTIMAL, np.array([z0, z1]), obj, self.clock() - t0,
+                        len(act), active, self.name, "optimal")
+
+
+@dataclass(frozen=True, slots=True)
+class PlanarState:
+    """:class:`PlanarSolver`'s state after some rows: their optimum and the rows taken."""
+
+    data: tuple[float, ...]
+    """``(p00, p01, p11, f0, f1, P^-1 entries i00, i01, i11, unconstrained u0, u1)``."""
+    z0: float
+    z1: float
+    line: int
+    """Row the optimum lies on (-1: none)."""
+    clamp: int
+    """Second row through the optimum, a vertex (-1: none)."""
+    rows: tuple[tuple[float, float, float, int], ...]
+    tols: tuple[float, ...]
+    l1: tuple[float, ...]
+    status: SolveStatus | None
+    """None while solvable; INFEASIBLE or FAILED once not (later rows change nothing)."""
+    message: str
+
+    @staticmethod
+    def failed(status: SolveStatus, message: str) -> PlanarState:
+        return PlanarState((), math.nan, math.nan, -1, -1, (), (), (), status, message)
 
 
 SOLVER_NAMES: dict[int, str] = {

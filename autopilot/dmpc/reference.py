@@ -44,6 +44,7 @@ the point of B with the most clearance; the result's :class:`WaypointStatus` say
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -52,7 +53,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from autopilot.dmpc import geometry as geo
-from autopilot.dmpc.qp import SOLVER_NAMES, QPProblem, QPSolver, SolveStatus, make_solver
+from autopilot.dmpc.qp import (
+    SOLVER_NAMES,
+    PlanarSolver,
+    QPProblem,
+    QPSolver,
+    SolveStatus,
+    make_solver,
+)
 from autopilot.msg.dmpc import Formation, FormationFrame, FormationSlot, NeighbourPlan, Obstacle
 from autopilot.params import Param
 
@@ -306,14 +314,19 @@ def _finite(*xs: object) -> bool:
     for x in xs:
         # Plain numbers and flat tuples of them (message fields) without numpy: this runs
         # tens of times per step.
-        if type(x) is float or type(x) is int:
-            if not math.isfinite(x):
+        t = type(x)
+        if t is float or t is int:
+            if not math.isfinite(x):  # type: ignore[arg-type]
                 return False
             continue
-        if type(x) is tuple and all(type(v) is float or type(v) is int for v in x):
-            if not all(math.isfinite(v) for v in x):
-                return False
-            continue
+        if t is tuple:
+            # A NaN or infinity in a flat tuple of numbers makes its sum non-finite; anything
+            # else (nested, not numbers, or a finite sum overflowing) goes to numpy below.
+            try:
+                if math.isfinite(sum(x)):  # type: ignore[arg-type]
+                    continue
+            except TypeError:
+                pass
         try:
             if not bool(np.isfinite(np.asarray(x, dtype=float)).all()):
                 return False
@@ -341,6 +354,13 @@ def formation_point(
     return np.asarray(np.asarray(z_leader, dtype=float) + off, dtype=float)
 
 
+def formation_point_xy(zx: float, zy: float, l_m: float, alpha_deg: float,
+                     frame: FormationFrame, leader_course_rad: float) -> tuple[float, float]:
+    """:func:`formation_point` for one point, in plain floats (the same expressions)."""
+    a = math.radians(alpha_deg) + (leader_course_rad if frame == "leader_course" else 0.0)
+    return zx + l_m * math.cos(a), zy + l_m * math.sin(a)
+
+
 def formation_error(
     z_i: Array,
     z_leader: Array,
@@ -362,10 +382,11 @@ def formation_error(
 
 def obstacle_centre(obs: Obstacle, t_s: float) -> Array:
     """Centre of ``obs`` at time ``t_s``: constant velocity, or along its waypoint track."""
-    c0 = np.asarray(obs.centre_ne_m, dtype=float)
     dt = max(0.0, t_s - obs.time_s)
     if not obs.track_ne_m:
-        return np.asarray(c0 + dt * np.asarray(obs.velocity_ne_m_s, dtype=float), dtype=float)
+        (cx, cy), (vx, vy) = obs.centre_ne_m, obs.velocity_ne_m_s
+        return np.array([cx + dt * vx, cy + dt * vy], dtype=float)
+    c0 = np.asarray(obs.centre_ne_m, dtype=float)
     pts = [c0, *(np.asarray(p, dtype=float) for p in obs.track_ne_m)]
     s = obs.track_speed_m_s * dt
     # First leg from the given centre to track[0], then the track; a loop closes track[-1] ->
@@ -395,12 +416,12 @@ def obstacle_speed(obs: Obstacle) -> float:
     """Speed of ``obs`` (m/s): its velocity's norm or its track speed."""
     if obs.track_ne_m:
         return abs(obs.track_speed_m_s)
-    return float(np.hypot(*obs.velocity_ne_m_s))
+    return math.hypot(*obs.velocity_ne_m_s)
 
 
-def _predicted_circle(cfg: WaypointConfig, nb: NeighbourPlan, c: Array, nstep: Array,
-                      point_time_s: float, psi: float, capped: bool = False
-                      ) -> tuple[Array, float]:
+def _predicted_circle(cfg: WaypointConfig, nb: NeighbourPlan, c: tuple[float, float],
+                      nstep: tuple[float, float], point_time_s: float, psi: float,
+                      capped: bool = False) -> tuple[tuple[float, float], float]:
     """(8) with the neighbour's next point predicted: j's new point lies in its own B_j, the
     step from its last point of length ``[d_min, d_max]`` within ``+-psi`` of its last step
     (a swarm of one type: j's B has our numbers). The disc about B_j's middle,
@@ -410,14 +431,14 @@ def _predicted_circle(cfg: WaypointConfig, nb: NeighbourPlan, c: Array, nstep: A
     a 100 m V slot, 79 m from the leader's last point, lies inside it: the followers could never
     take their slots. A stale plan still grows by ``V_cruise`` per second of extra age (up to
     ``DMPC_STALE_CAP_S`` when ``capped``, see :func:`neighbour_radius`)."""
-    u = nstep / float(np.hypot(*nstep))
+    ln = math.hypot(nstep[0], nstep[1])
     a_c = 0.5 * (cfg.d_min + cfg.d_max)
     r_b = math.hypot(0.5 * (cfg.d_max - cfg.d_min),
                      max(cfg.d_max * math.sin(psi), cfg.d_min * math.tan(psi)))
     age = _age(cfg, nb, point_time_s, capped)
     d = (cfg.r_uav_m + nb.radius_m + cfg.delta_m + nb.delta_m + r_b
          + cfg.v_max_m_s * max(0.0, age - cfg.tau_s))
-    return np.asarray(c + a_c * u, dtype=float), float(d)
+    return (c[0] + a_c * (nstep[0] / ln), c[1] + a_c * (nstep[1] / ln)), float(d)
 
 
 def _age(cfg: WaypointConfig, nb: NeighbourPlan, point_time_s: float, capped: bool) -> float:
@@ -447,16 +468,22 @@ def neighbour_radius(cfg: WaypointConfig, nb: NeighbourPlan, point_time_s: float
 class _Rows:
     """Constraint rows ``G z <= h`` in coordinates relative to the previous point, with labels."""
 
-    G: list[Array] = field(default_factory=list)
+    G: list[tuple[float, float]] = field(default_factory=list)
+    """Rows as plain pairs: most are only ever handed to the planar solver."""
     h: list[float] = field(default_factory=list)
     labels: list[str] = field(default_factory=list)
     _memo: tuple[int, Array, Array] | None = field(default=None, repr=False, compare=False)
     """:meth:`arrays` of the first ``n`` rows (rows are only ever appended)."""
 
-    def add(self, g: Array, hv: float, label: str) -> None:
-        self.G.append(np.asarray(g, dtype=float))
+    def add(self, g: Array | tuple[float, float], hv: float, label: str) -> None:
+        self.G.append((float(g[0]), float(g[1])))
         self.h.append(float(hv))
         self.labels.append(label)
+
+    @staticmethod
+    def of(G: Array, h: Array, labels: Sequence[str]) -> _Rows:
+        """Rows from arrays ``G`` (m, 2) and ``h`` (m,)."""
+        return _Rows([(a, b) for a, b in G.tolist()], h.tolist(), list(labels))
 
     def extend(self, other: _Rows) -> None:
         self.G += other.G
@@ -474,15 +501,17 @@ class _Rows:
         return self._memo[1], self._memo[2]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class _Hazard:
     label: str
-    centre: Array
-    """Relative to the previous point."""
+    cx: float
+    cy: float
+    """The centre, relative to the previous point."""
     radius: float
     edges: int
     is_obstacle: bool
-    step: Array
+    sx: float
+    sy: float
     """The hazard's own motion in one outer step (the neighbour's last reference step)."""
     mid: float = math.nan
     """Fallback radius with half the tracking margins: ``R_i + R_j + travel + (delta_i +
@@ -494,9 +523,17 @@ class _Hazard:
     edge: tuple[Array, float] | None = field(default=None, compare=False, repr=False)
     """Memo of :func:`_obstacle_edge`."""
 
+    @property
+    def centre(self) -> Array:
+        return np.array([self.cx, self.cy])
 
-def _hazard_row(hz: _Hazard, right_rule: bool, own_step: Array, closing_min: float
-                ) -> tuple[Array, float]:
+    @property
+    def step(self) -> Array:
+        return np.array([self.sx, self.sy])
+
+
+def _hazard_row(hz: _Hazard, right_rule: bool, own_step: tuple[float, float],
+                closing_min: float) -> tuple[tuple[float, float], float]:
     """(7) for one hazard as a ``G w <= h`` row (``n . w >= c`` becomes ``-n . w <= -c``).
 
     Obstacles: the paper's fixed polytope and edge selection (6). Aircraft: the polytope is
@@ -510,23 +547,74 @@ def _hazard_row(hz: _Hazard, right_rule: bool, own_step: Array, closing_min: flo
     """
     if hz.is_obstacle:
         n, c = _obstacle_edge(hz)
-        return -n, -c
-    rng = float(np.hypot(*hz.centre))
-    los = geo.heading_of(-hz.centre)  # from the hazard to us
-    closing = float(hz.centre @ (own_step - hz.step)) / max(rng, 1e-9)
+        return (-float(n[0]), -float(n[1])), -c
+    cx, cy = hz.cx, hz.cy
+    rng = math.hypot(cx, cy)
+    los = math.atan2(-cy, -cx)  # from the hazard to us
+    closing = (cx * (own_step[0] - hz.sx) + cy * (own_step[1] - hz.sy)) / max(rng, 1e-9)
     tilt = math.pi / hz.edges if (right_rule and closing > closing_min) else 0.0
-    n = geo.unit(los - tilt)
-    return -n, -(float(n @ hz.centre) + hz.radius)
+    nx, ny = math.cos(los - tilt), math.sin(los - tilt)
+    return (-nx, -ny), -((nx * cx + ny * cy) + hz.radius)
+
+
+_ORIGIN = np.zeros(2)
+_ORIGIN.setflags(write=False)
 
 
 def _obstacle_edge(hz: _Hazard) -> tuple[Array, float]:
     """(6)-(7) for an obstacle from the previous point (the origin): ``n . w >= c``. Selected
     once per hazard: the row (1b), the look-ahead and the fallback all use it."""
     if hz.edge is None:
-        object.__setattr__(hz, "edge", geo.avoidance_halfplane(
-            hz.centre, hz.radius, hz.edges, np.zeros(2)))
-    assert hz.edge is not None
+        hz.edge = geo.avoidance_halfplane((hz.cx, hz.cy), hz.radius, hz.edges, _ORIGIN)
     return hz.edge
+
+
+class _StepQP:
+    """The waypoint QPs of one step: one cost, rows that vary. A QP is a prefix of rows (shared
+    by the slices of a stage) plus its own rows; rows that hold everywhere in B (radius
+    ``r_b``, :func:`_binds`) are left out. The planar solver takes them as floats, with no
+    array built, and solves a prefix once: :meth:`PlanarSolver.add_rows` resumes from its
+    optimum, the same result as solving prefix and rows afresh. Other back ends get arrays.
+    ``clock[0]`` accumulates the solve time."""
+
+    def __init__(self, P: Array, q: Array, solver: QPSolver, clock: list[float],
+                 r_b: float) -> None:
+        self.P, self.q, self.solver, self.clock, self.r_b = P, q, solver, clock, r_b
+        self.planar = solver if isinstance(solver, PlanarSolver) else None
+        if self.planar is not None:
+            (p00, p01), (_, p11) = P.tolist()
+            self._start = self.planar.begin((p00, p01, p11), (float(q[0]), float(q[1])))
+
+    def _rows(self, G: Sequence[tuple[float, float]], h: Sequence[float], k0: int
+              ) -> list[tuple[float, float, float, int]]:
+        r_b = self.r_b
+        return [(g0, g1, hv, k0 + k) for k, ((g0, g1), hv) in enumerate(zip(G, h, strict=True))
+                if not (hv >= 0.0 and math.hypot(g0, g1) * r_b <= hv)]
+
+    def prefix(self, G: Sequence[tuple[float, float]], h: Sequence[float]) -> object:
+        """Rows shared by several QPs, for :meth:`solve`."""
+        if self.planar is None:
+            return (list(G), list(h))
+        t0 = self.planar.clock()
+        st = self.planar.add_rows(self._start, self._rows(G, h, 0))
+        self.clock[0] += self.planar.clock() - t0
+        return (st, len(G))
+
+    def solve(self, pre: object, G: Sequence[tuple[float, float]] = (),
+              h: Sequence[float] = ()) -> Array | None:
+        """The optimum over the rows of ``pre`` and ``G w <= h``; None if infeasible or failed."""
+        if self.planar is None:
+            G0, h0 = pre  # type: ignore[misc]
+            Ga = np.array([*G0, *G], dtype=float).reshape(-1, 2)
+            return _solve_qp(self.P, self.q, *_needed(Ga, np.array([*h0, *h], dtype=float),
+                                                      self.r_b), self.solver, self.clock)
+        st, n0 = pre  # type: ignore[misc]
+        t0 = self.planar.clock()
+        res = self.planar.result(self.planar.add_rows(st, self._rows(G, h, n0)), t0)
+        self.clock[0] += res.solve_time_s
+        if res.status is not SolveStatus.OPTIMAL or res.solution is None:
+            return None
+        return res.solution
 
 
 def _solve_qp(
@@ -577,6 +665,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         return WaypointResult(WaypointStatus.FALLBACK_INVALID, pt.copy(),
                                0.0, (), 0, pt.copy(), ("z_prev:nonfinite",))
 
+    px, py = float(p[0]), float(p[1])
     if not _finite(inp.point_time_s):
         # Without a time, plans cannot be aged nor obstacles predicted: take every plan as
         # fresh and every obstacle where it was given (said in notes; the caller's bug).
@@ -607,35 +696,40 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     slot = formation.slot(inp.uav_id) if formation is not None else None
     if not is_leader and slot is not None:
         if leader_plan is not None and _finite(leader_plan.planned_step_ne_m):
-            lstep = np.asarray(leader_plan.planned_step_ne_m, dtype=float)
-            lcourse = geo.heading_of(lstep) if float(np.hypot(*lstep)) > 1e-6 else (
-                geo.heading_of(np.asarray(leader_plan.velocity_ne_m_s, dtype=float))
-                if _finite(leader_plan.velocity_ne_m_s) else 0.0)
-            zl = np.asarray(leader_plan.planned_point_ne_m, dtype=float)
+            # Plain floats: two-vectors in numpy cost more in calls than in arithmetic.
+            lsx, lsy = (float(v) for v in leader_plan.planned_step_ne_m)
+            lvx, lvy = leader_plan.velocity_ne_m_s
+            lcourse = math.atan2(lsy, lsx) if math.hypot(lsx, lsy) > 1e-6 else (
+                math.atan2(float(lvy), float(lvx)) if _finite(leader_plan.velocity_ne_m_s)
+                else 0.0)
+            zlx, zly = (float(v) for v in leader_plan.planned_point_ne_m)
             if cfg.form_lead:
                 age = max(0.0, inp.point_time_s - leader_plan.point_time_s)
-                zl = zl + lstep * (age / cfg.tau_s)
+                zlx, zly = zlx + lsx * (age / cfg.tau_s), zly + lsy * (age / cfg.tau_s)
             assert formation is not None
-            target = formation_point(zl, slot.l_m, slot.alpha_deg, formation.frame, lcourse)
+            tx, ty = formation_point_xy(zlx, zly, slot.l_m, slot.alpha_deg, formation.frame,
+                                      lcourse)
             if cfg.form_lead:
                 # The gamma term of (3) penalises speed: matching the leader's step v, the
                 # optimum of (3) trails the target by gamma T^-1 v. Lead the target by as much.
-                target = target + cfg.gamma * lstep / np.asarray(cfg.t_gain)
-                if cfg.form_brake_m_s2 > 0.0 and _finite(target):
+                tg0, tg1 = (float(v) for v in cfg.t_gain)
+                tx, ty = tx + cfg.gamma * lsx / tg0, ty + cfg.gamma * lsy / tg1
+                if cfg.form_brake_m_s2 > 0.0 and math.isfinite(tx) and math.isfinite(ty):
                     # Unconstrained, the QP's step is w = s_L + T/(T + gamma) e, e the gap left
                     # after matching the leader's step s_L: 5/6 of it per step, at whatever
                     # closing speed, and (1d)'s acceleration bound cannot brake that in time:
                     # the followers overshot and swung about their slots for minutes. Cap the
                     # closing step at sqrt(2 a tau^2 |e|) and move the target to match.
-                    tg = np.asarray(cfg.t_gain)
-                    k_ = tg / (tg + cfg.gamma)
-                    e = target - p - lstep * (1.0 + cfg.gamma / tg)  # = slot - p - s_L
-                    en = float(np.hypot(*e))
+                    k0, k1 = tg0 / (tg0 + cfg.gamma), tg1 / (tg1 + cfg.gamma)
+                    mx, my = lsx * (1.0 + cfg.gamma / tg0), lsy * (1.0 + cfg.gamma / tg1)
+                    ex, ey = tx - px - mx, ty - py - my  # = slot - p - s_L
+                    en = math.hypot(ex, ey)
                     if en > 1e-9:
-                        close = min(float(np.max(k_)) * en, math.sqrt(
+                        close = min(max(k0, k1) * en, math.sqrt(
                             2.0 * cfg.form_brake_m_s2 * cfg.tau_s ** 2 * en))
-                        e_cap = e / en * close
-                        target = p + lstep * (1.0 + cfg.gamma / tg) + e_cap / k_
+                        tx = px + mx + ex / en * close / k0
+                        ty = py + my + ey / en * close / k1
+            target = np.array([tx, ty])
         else:
             notes.append("formation:no_leader_plan")
     if target is None and inp.goal_ne_m is not None:
@@ -645,9 +739,12 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             notes.append("goal:nonfinite")
 
     # --- direction of B
-    step_prev = p - np.asarray(inp.z_prev2, dtype=float).reshape(-1)
-    if _finite(step_prev) and float(np.hypot(*step_prev)) > 1e-6:
-        theta = geo.heading_of(step_prev)
+    z2 = np.asarray(inp.z_prev2, dtype=float).reshape(-1)
+    spx, spy = (px - float(z2[0]), py - float(z2[1])) if z2.shape == (2,) else (math.nan,) * 2
+    step_ok = math.isfinite(spx) and math.isfinite(spy)
+    step_len = math.hypot(spx, spy) if step_ok else math.nan
+    if step_ok and step_len > 1e-6:
+        theta = math.atan2(spy, spx)
     elif inp.heading_rad is not None and _finite(inp.heading_rad):
         theta = float(inp.heading_rad)
     elif target is not None and float(np.hypot(*(target - p))) > 1e-6:
@@ -665,7 +762,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     if is_leader and formation is not None:
         d_hi = max(min(cfg.v_lead_m_s, cfg.v_max_m_s) * cfg.tau_s, cfg.d_min * 1.001)
     HB, hB = geo.performance_region(zero, theta, cfg.d_min, d_hi, psi, cfg.chords)
-    rows_b = _Rows(list(HB), list(hB), geo.region_labels(cfg.chords))
+    rows_b = _Rows.of(HB, hB, geo.region_labels(cfg.chords))
 
     # --- hazards (relative to p), (1a) and (1b)
     hazards: list[_Hazard] = []
@@ -678,16 +775,18 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     fresh_s = 1.5 * cfg.tau_s
     any_current = any(inp.point_time_s - nb.point_time_s <= fresh_s for nb in neighbours)
     for nb in neighbours:
-        c = np.asarray(nb.planned_point_ne_m, dtype=float) - p
+        qx, qy = nb.planned_point_ne_m
+        c = (float(qx) - px, float(qy) - py)
         capped = any_current and inp.point_time_s - nb.point_time_s > cfg.stale_cap_s
         if capped:
             notes.append(f"1a:uav{nb.uav_id}:stale_cap")
         d = neighbour_radius(cfg, nb, inp.point_time_s, capped)
-        if float(np.hypot(*c)) - d > cut:
+        if math.hypot(c[0], c[1]) - d > cut:
             continue  # cannot reach the circle within the horizon the cut-off stands for
-        nstep = np.asarray(nb.planned_step_ne_m, dtype=float)
+        nstep = (float(nb.planned_step_ne_m[0]), float(nb.planned_step_ne_m[1]))
+        nstep_ok = math.isfinite(nstep[0]) and math.isfinite(nstep[1])
         core = cfg.r_uav_m + nb.radius_m
-        if cfg.nbr_predict and _finite(nstep) and float(np.hypot(*nstep)) > 1e-6:
+        if cfg.nbr_predict and nstep_ok and math.hypot(nstep[0], nstep[1]) > 1e-6:
             c, d = _predicted_circle(cfg, nb, c, nstep, inp.point_time_s, psi, capped)
         # Fallback tiers: the tracking margins delta are given up, never the neighbour's
         # possible travel (the disc over B_j, or Delta_j for the paper's circle): a reference
@@ -696,34 +795,38 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         travel = max(0.0, d - (core + cfg.delta_m + nb.delta_m))
         # A capped circle is a fixed region: avoided like an obstacle (static, with the
         # obstacles' turn look-ahead), since a circle that big is not passed like an aircraft.
-        hazards.append(_Hazard(f"1a:uav{nb.uav_id}", c, d,
-                               cfg.edges_obs if capped else cfg.edges_uav, capped,
-                               zero if capped or not _finite(nstep) else nstep,
+        sx, sy = (0.0, 0.0) if capped or not nstep_ok else nstep
+        hazards.append(_Hazard(f"1a:uav{nb.uav_id}", c[0], c[1], d,
+                               cfg.edges_obs if capped else cfg.edges_uav, capped, sx, sy,
                                core + travel + 0.5 * (cfg.delta_m + nb.delta_m),
                                core + travel))
     for ob in obstacles:
-        c = obstacle_centre(ob, inp.point_time_s) - p
+        oc = obstacle_centre(ob, inp.point_time_s)
+        ob_before = obstacle_centre(ob, inp.point_time_s - cfg.tau_s)
+        c = (float(oc[0]) - px, float(oc[1]) - py)
         d = ob.radius_m + cfg.r_uav_m + cfg.delta_m + obstacle_speed(ob) * cfg.tau_s
-        c_before = obstacle_centre(ob, inp.point_time_s - cfg.tau_s) - p
-        hazards.append(_Hazard(f"1b:obs{ob.obstacle_id}", c, d, cfg.edges_obs, True,
-                               c - c_before, d, ob.radius_m + cfg.r_uav_m))
+        hazards.append(_Hazard(f"1b:obs{ob.obstacle_id}", c[0], c[1], d, cfg.edges_obs, True,
+                               float(oc[0] - ob_before[0]), float(oc[1] - ob_before[1]),
+                               d, ob.radius_m + cfg.r_uav_m))
     n_near = sum(not hz.is_obstacle for hz in hazards)
     # Our own last step (the relative motion decides; at full speed when unknown).
-    own_step = step_prev if _finite(step_prev) and float(np.hypot(*step_prev)) > 1e-6 else (
-        d_hi * geo.unit(theta))
+    own = (spx, spy) if step_ok and step_len > 1e-6 else (d_hi * math.cos(theta),
+                                                          d_hi * math.sin(theta))
     rows_h = _Rows()
     for hz in hazards:
-        g, hv = _hazard_row(hz, cfg.uav_right_rule, own_step, cfg.d_min)
+        g, hv = _hazard_row(hz, cfg.uav_right_rule, own, cfg.d_min)
         rows_h.add(g, hv, hz.label)
 
     # --- (1d)
     rows_z = _Rows()
+    Hz = hz_ = None
     if inp.region_z is not None:
         Hz, hz_ = (np.asarray(a, dtype=float) for a in inp.region_z)
         if Hz.ndim == 2 and Hz.shape[1] == 2 and hz_.shape == (Hz.shape[0],) and _finite(Hz, hz_):
-            rows_z = _Rows(list(Hz), (hz_ - Hz @ p).tolist(),
-                           [f"1d:{k}" for k in range(Hz.shape[0])])
+            hz_ = hz_ - Hz @ p
+            rows_z = _Rows.of(Hz, hz_, _z_labels(Hz.shape[0]))
         else:
+            Hz = hz_ = None
             notes.append("1d:invalid")
 
     # The turn the look-ahead may count on. B allows +-psi per step, but (1d) may allow less:
@@ -735,10 +838,9 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # entered it). So the slices span the turn B and Z allow together, and the turn radius is
     # the present step length over that turn.
     psi_look, r_turn = psi, d_hi / max(psi, 1e-6)
-    if rows_z.labels:
-        psi_look = _max_turn_in(rows_b, rows_z, theta, psi)
-        d_ref = min(max(float(np.hypot(*step_prev)) if _finite(step_prev) else d_hi, cfg.d_min),
-                    d_hi)
+    if Hz is not None and hz_ is not None:
+        psi_look = _max_turn_in(np.vstack((HB, Hz)), np.concatenate((hB, hz_)), theta, psi)
+        d_ref = min(max(step_len if step_ok else d_hi, cfg.d_min), d_hi)
         r_turn = max(r_turn, d_ref / max(psi_look, 1e-3))
 
     # --- (1e), leader only: z_form_f = z + off_f, off_f frozen at the previous direction (the
@@ -746,6 +848,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     rows_e = _Rows()
     e_edges: list[tuple[Array, float, str]] = []  # (n, c): n . w >= c, for the look-ahead
     if is_leader and formation is not None:
+        obs_rel = [(ob, obstacle_centre(ob, inp.point_time_s) - p, obstacle_speed(ob))
+                   for ob in obstacles]
         for sl in formation.slots:
             if sl.uav_id == inp.uav_id or not _finite(sl.l_m, sl.alpha_deg):
                 continue
@@ -755,23 +859,26 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             lin = 2.0 * abs(sl.l_m) * math.sin(0.5 * psi) if turning else 0.0
             fp = next((nb for nb in neighbours if nb.uav_id == sl.uav_id), None)
             r_f, d_f = (fp.radius_m, fp.delta_m) if fp is not None else (cfg.r_uav_m, cfg.delta_m)
-            for ob in obstacles:
-                c = obstacle_centre(ob, inp.point_time_s) - p
-                d = ob.radius_m + r_f + d_f + obstacle_speed(ob) * cfg.tau_s + lin
-                n, cc = geo.avoidance_halfplane(c, d, cfg.edges_obs, off)
+            for ob, c_rel, v_ob in obs_rel:
+                d = ob.radius_m + r_f + d_f + v_ob * cfg.tau_s + lin
+                n, cc = geo.avoidance_halfplane(c_rel, d, cfg.edges_obs, off)
                 lab = f"1e:uav{sl.uav_id}:obs{ob.obstacle_id}"
-                rows_e.add(-n, -(cc - float(n @ off)), lab)
-                e_edges.append((n, cc - float(n @ off), lab))
+                ce = cc - float(n[0] * off[0] + n[1] * off[1])
+                rows_e.add((-float(n[0]), -float(n[1])), -ce, lab)
+                e_edges.append((n, ce, lab))
 
     # --- cost: gamma |w|^2 + (w - g)' T (w - g), w = z - p
-    T = np.diag(cfg.t_gain)
-    P = 2.0 * (cfg.gamma * np.eye(2) + T)
+    t0_, t1_ = (float(v) for v in cfg.t_gain)
+    p00, p01, p11 = 2.0 * (cfg.gamma + t0_), 0.0, 2.0 * (cfg.gamma + t1_)
+    P = np.array([[p00, p01], [p01, p11]])
     have_target = target is not None
-    g_rel = (target - p) if target is not None else zero
-    q = -2.0 * (T @ g_rel) if have_target else zero.copy()
+    q0, q1 = ((-2.0 * t0_ * (float(target[0]) - px), -2.0 * t1_ * (float(target[1]) - py))
+              if target is not None else (0.0, 0.0))
+    q = np.array([q0, q1])
 
     def cost(w: Array) -> float:
-        return float(0.5 * w @ P @ w + q @ w)
+        w0, w1 = w.tolist()
+        return 0.5 * (p00 * w0 * w0 + 2.0 * p01 * w0 * w1 + p11 * w1 * w1) + q0 * w0 + q1 * w1
 
     soft_weight = 1e5 * (cfg.gamma + max(cfg.t_gain))
 
@@ -796,31 +903,36 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # the right tangent to the circle (a velocity obstacle passed on the right). Linear in z.
     rows_look = _Rows()
     for hz in hazards:
-        rng = float(np.hypot(*hz.centre))
+        cx, cy = hz.cx, hz.cy
+        rng = math.hypot(cx, cy)
         if hz.is_obstacle or rng <= hz.radius:
             continue
-        rel = own_step - hz.step
-        closing = float(hz.centre @ rel) / rng  # range decrease, m per step
+        rx, ry = own[0] - hz.sx, own[1] - hz.sy
+        closing = (cx * rx + cy * ry) / rng  # range decrease, m per step
         if closing <= 0.0 or (rng - hz.radius) / closing > cfg.look_s / cfg.tau_s:
             continue
-        side = float(hz.centre[0] * rel[1] - hz.centre[1] * rel[0])  # > 0: we pass right
-        if side < -hz.radius * max(float(np.hypot(*rel)), 1e-9):
+        side = cx * ry - cy * rx  # > 0: we pass right
+        if side < -hz.radius * max(math.hypot(rx, ry), 1e-9):
             continue  # already passing clear on its left: forcing the right would cross it
-        tangent = geo.unit(geo.heading_of(hz.centre) + math.asin(hz.radius / rng))
-        m = np.array([-tangent[1], tangent[0]])  # m . r = cross(tangent, r) >= 0: right of it
-        rows_look.add(-m, -float(m @ hz.step), f"look:{hz.label}")
+        tang = math.atan2(cy, cx) + math.asin(hz.radius / rng)
+        mx, my = -math.sin(tang), math.cos(tang)  # m . r = cross(tangent, r) >= 0: right of it
+        rows_look.add((-mx, -my), -(mx * hz.sx + my * hz.sy), f"look:{hz.label}")
 
     # A fresh (stateless to the caller) back end per step: the rows change every step anyway.
     solver = make_solver(cfg.solver)
-    # The soft look-ahead QP has a slack, three unknowns: a general back end for it.
-    soft_solver = make_solver("daqp") if cfg.solver == PLANAR else solver
+    # The soft look-ahead QP has a slack, three unknowns: a general back end for it (made
+    # when first needed: most steps never get there).
+    soft_solvers: list[QPSolver] = []
+
+    sq = _StepQP(P, q, solver, qp_time, d_hi)
 
     has_obs = any(hz.is_obstacle for hz in hazards)
     # The look-ahead's obstacle edges do not depend on the slice: select them (6) once. A
     # moving obstacle's edge comes towards us while we turn: its room is scaled up to 2x by
     # its closing speed.
     look_edges = [
-        (n, c, f"look:{hz.label}", 1.0 + min(max(float(n @ hz.step) / cfg.d_max, 0.0), 1.0))
+        (n, c, f"look:{hz.label}",
+         1.0 + min(max((float(n[0]) * hz.sx + float(n[1]) * hz.sy) / cfg.d_max, 0.0), 1.0))
         for hz in hazards if hz.is_obstacle
         for n, c in (_obstacle_edge(hz),)
     ]
@@ -837,19 +949,18 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             rr0.extend(rows_look)
             rows = rr0
         look_e = look_e and bool(e_edges) and any(lab.startswith("1e:") for lab in rows.labels)
+        pre = sq.prefix(rows.G, rows.h)
         if not ((look_obs and has_obs) or look_e):
-            G, h = rows.arrays()
-            w = _solve_qp(P, q, *_needed(G, h, d_hi), solver, qp_time)
+            w = sq.solve(pre)
             return None if w is None else (w, rows)
         # Turn look-ahead: one QP per direction slice of B, obstacle edges pushed out by the
         # turn room from the slice's worst heading; keep the cheapest.
-        G0, h0 = rows.arrays()
         key = (look_obs, look_e)
         if key not in slice_cache:
             sl_ = _slice_rows(theta, psi_look, max(1, cfg.turn_slices), r_turn,
                               look_edges if look_obs else [], e_edges if look_e else [])
-            slice_cache[key] = (sl_, all(not bool(np.any(_needed_mask(*ex.arrays(), d_hi)[2:]))
-                                         for ex in sl_))
+            slice_cache[key] = (sl_, not any(_binds(g, hv, d_hi) for ex in sl_
+                                             for g, hv in zip(ex.G[2:], ex.h[2:], strict=True)))
         slices, idle = slice_cache[key]
         if idle:
             # No look-ahead row can bind anywhere in B (every hazard is far): the slices only
@@ -861,16 +972,17 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             last, first = slices[-1], slices[0]
             both.add(last.G[0], 0.0, last.labels[0])
             both.add(first.G[1], 0.0, first.labels[1])
-            G, h = both.arrays()
-            w = _solve_qp(P, q, *_needed(G, h, d_hi), solver, qp_time)
+            w = sq.solve(pre, both.G[-2:], both.h[-2:])
             return None if w is None else (w, both)
         best: tuple[float, Array, _Rows] | None = None
         for extra in slices:
-            Gx, hx = extra.arrays()
             if soft and len(extra.labels) > 2:
                 # The look-ahead rows (not the slice's two direction rows) with one slack,
                 # heavily penalised: the turn that comes closest to having the room.
-                got_s = _solve_soft(P, q, rows, extra, soft_solver, qp_time, soft_weight, d_hi)
+                if not soft_solvers:
+                    soft_solvers.append(make_solver("daqp") if cfg.solver == PLANAR else solver)
+                got_s = _solve_soft(P, q, rows, extra, soft_solvers[0], qp_time, soft_weight,
+                                    d_hi)
                 if got_s is not None:
                     w, sl = got_s
                     c_ = cost(w) + 0.5 * soft_weight * sl * sl
@@ -882,8 +994,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                         hard.labels += extra.labels[:2]
                         best = (c_, w, hard)
                 continue
-            G, h = np.vstack((G0, Gx)), np.concatenate((h0, hx))
-            w = _solve_qp(P, q, *_needed(G, h, d_hi), solver, qp_time)
+            w = sq.solve(pre, extra.G, extra.h)
             if w is not None and (best is None or cost(w) < best[0] - 1e-9):
                 rr = _Rows()
                 rr.extend(rows)
@@ -943,6 +1054,11 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                            target.copy() if target is not None else p + w, tuple(notes), n_near)
 
 
+@functools.lru_cache(maxsize=8)
+def _z_labels(m: int) -> tuple[str, ...]:
+    return tuple(f"1d:{k}" for k in range(m))
+
+
 def _turn_margins(n: Array, lo: Array, hi: Array, r_turn: float) -> Array:
     """Room a turn of radius ``r_turn`` needs to stay outside a line of outward normal ``n``,
     for each heading interval ``[lo_j, hi_j]``.
@@ -959,6 +1075,19 @@ def _turn_margins(n: Array, lo: Array, hi: Array, r_turn: float) -> Array:
     return np.asarray(np.where(a <= 0.0, 0.0, room), dtype=float)
 
 
+def _turn_margin(nx: float, ny: float, lo: float, hi: float, r_turn: float) -> float:
+    """:func:`_turn_margins` for one interval, in plain floats (the slices' hot path; the same
+    expressions)."""
+    toward = math.atan2(-ny, -nx)
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    wr = math.fmod(toward - mid + math.pi, 2.0 * math.pi)
+    off = abs((wr + 2.0 * math.pi if wr <= 0.0 else wr) - math.pi)
+    a = 1.0 if off <= half else math.cos(min(off - half, math.pi))
+    if a <= 0.0:
+        return 0.0
+    return r_turn * (1.0 - math.sqrt(max(0.0, 1.0 - a * a)))
+
+
 def _slice_rows(theta: float, psi: float, k: int, r_turn: float,
                 obs_edges: Sequence[tuple[Array, float, str, float]],
                 e_edges: Sequence[tuple[Array, float, str]]) -> list[_Rows]:
@@ -966,23 +1095,27 @@ def _slice_rows(theta: float, psi: float, k: int, r_turn: float,
     psi]``: the slice's two direction rows, then every edge ``n . w >= c`` pushed out by the
     turn room from the slice's worst heading (``scale`` times it for an obstacle edge, whose
     ``scale`` counts its closing speed), when that room is positive."""
-    j = np.arange(k)
-    los = theta - psi + 2.0 * psi * j / k
-    his = theta - psi + 2.0 * psi * (j + 1) / k
-    edges = [*obs_edges, *((n, c, f"look:{lab}", 1.0) for n, c, lab in e_edges)]
-    rooms = [scale * _turn_margins(n, los, his, r_turn) for n, _, _, scale in edges]
+    edges = [(float(n[0]), float(n[1]), c, lab, scale) for n, c, lab, scale in obs_edges]
+    edges += [(float(n[0]), float(n[1]), c, f"look:{lab}", 1.0) for n, c, lab in e_edges]
     out = []
     for i in range(k):
+        lo = theta - psi + 2.0 * psi * i / k
+        hi = theta - psi + 2.0 * psi * (i + 1) / k
         extra = _Rows()
-        ul, uh = geo.unit(float(his[i])), geo.unit(float(los[i]))
-        extra.add(np.array([-ul[1], ul[0]]), 0.0, f"look:slice{i}+")
-        extra.add(-np.array([-uh[1], uh[0]]), 0.0, f"look:slice{i}-")
-        for (n, c, lab, _), room in zip(edges, rooms, strict=True):
-            m = float(room[i])
+        extra.add((-math.sin(hi), math.cos(hi)), 0.0, f"look:slice{i}+")
+        extra.add((math.sin(lo), -math.cos(lo)), 0.0, f"look:slice{i}-")
+        for nx, ny, c, lab, scale in edges:
+            m = scale * _turn_margin(nx, ny, lo, hi, r_turn)
             if m > 0.0:
-                extra.add(-n, -(c + m), lab)
+                extra.add((-nx, -ny), -(c + m), lab)
         out.append(extra)
     return out
+
+
+def _binds(g: tuple[float, float], hv: float, r_b: float) -> bool:
+    """Whether the row ``g w <= hv`` can bind somewhere in B (:func:`_needed_mask` for one
+    row)."""
+    return not (hv >= 0.0 and math.hypot(g[0], g[1]) * r_b <= hv)
 
 
 def _needed_mask(G: Array, h: Array, r_b: float) -> NDArray[np.bool_]:
@@ -1029,32 +1162,43 @@ def _solve_soft(P: Array, q: Array, rows: _Rows, soft: _Rows, solver: QPSolver,
     return np.asarray(x[:2], dtype=float), max(0.0, float(x[2]))
 
 
-def _max_turn_in(rows_b: _Rows, rows_z: _Rows, theta: float, psi: float, n: int = 16) -> float:
+def _max_turn_in(G: Array, h: Array, theta: float, psi: float, n: int = 16) -> float:
     """Largest turn ``phi <= psi`` (both sides: the smaller) for which the ray at
     ``theta +- phi`` from the previous point meets ``B`` and ``Z`` together (0 if only straight
     ahead does, ``psi`` if ``Z`` does not limit the turn).
 
-    :func:`_ray_interval` for the ``2 (n + 1)`` rays at once (the same tests, in arrays)."""
-    rr = _Rows()
-    rr.extend(rows_b)
-    rr.extend(rows_z)
-    G, h = rr.arrays()
-    phis = np.linspace(psi, 0.0, n + 1)
-    ang = theta + np.concatenate((phis, -phis))
-    U = np.column_stack((np.cos(ang), np.sin(ang)))
+    ``(G, h)``: the rows of B then Z. :func:`_ray_interval` for the ``2 (n + 1)`` rays at
+    once (the same tests, in arrays)."""
+    grid, both = _turn_grid(psi, n)
+    ang = theta + both
+    U = np.empty((2 * (n + 1), 2))
+    np.cos(ang, out=U[:, 0])
+    np.sin(ang, out=U[:, 1])
     GU = U @ G.T  # (2 (n + 1), m): row k's g . u
     pos, neg = GU > 1e-12, GU < -1e-12
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = h[None, :] / GU
-    t_hi = np.where(pos, ratio, np.inf).min(axis=1, initial=np.inf)
-    t_lo = np.maximum(np.where(neg, ratio, -np.inf).max(axis=1, initial=-np.inf), 0.0)
-    blocked = np.any(~pos & ~neg & (h[None, :] < -1e-9), axis=1)
-    ok = (~blocked & np.isfinite(t_hi) & ~(t_lo > t_hi + 1e-9)).reshape(2, n + 1)
+    hb = h[None, :]
+    t_hi = np.divide(hb, GU, out=np.full(GU.shape, np.inf), where=pos).min(axis=1)
+    t_lo = np.divide(hb, GU, out=np.full(GU.shape, -np.inf), where=neg).max(axis=1)
+    np.maximum(t_lo, 0.0, out=t_lo)
+    ok_ = (t_hi < np.inf) & (t_lo <= t_hi + 1e-9)
+    par = ~(pos | neg)  # rays parallel to a row: blocked if the row excludes the origin
+    if par.any():
+        ok_ &= ~(par & (h < -1e-9)).any(axis=1)
+    ok = ok_.reshape(2, n + 1).tolist()
     best = psi
     for side in ok:
-        hit = np.flatnonzero(side)
-        best = min(best, float(phis[hit[0]]) if hit.size else 0.0)
+        # The first hit from the full turn down; none on a side: straight ahead only.
+        best = min(best, grid[side.index(True)]) if True in side else 0.0
     return best
+
+
+@functools.lru_cache(maxsize=8)
+def _turn_grid(psi: float, n: int) -> tuple[list[float], Array]:
+    """The turns :func:`_max_turn_in` tries, ``psi`` down to 0, and both sides of them."""
+    phis = np.linspace(psi, 0.0, n + 1)
+    both = np.concatenate((phis, -phis))
+    both.setflags(write=False)
+    return phis.tolist(), both
 
 
 def _clearance(points: Array, hazards: Sequence[_Hazard], tier: int = 0) -> Array:

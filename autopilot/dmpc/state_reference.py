@@ -157,6 +157,27 @@ def reference_window(
     return ReferenceWindow(x=xs, u=us, next_state=ReferenceState(x=xs[1].copy(), e=e1.copy()))
 
 
+def reference_window_map(
+    model: NominalModel, gain: ReferenceGain, n: int, feedforward: bool = True
+) -> FloatArray:
+    """:func:`reference_window` over ``n`` steps as one matrix.
+
+    (13)-(14) are linear without a constant term, so ``[vec x~(t..t+N); vec u~(t..t+N-1);
+    e~(t+1)] = M [x~(t); e~(t); vec z~(t..t+N)]``. Built column by column from
+    :func:`reference_window` on unit inputs: one product per step instead of ``N`` small
+    ones (about 160 -> 10 us at N = 20), equal up to rounding.
+    """
+    n_in = NX + NZ + NZ * (n + 1)
+    cols = []
+    for k in range(n_in):
+        s = np.zeros(n_in)
+        s[k] = 1.0
+        w = reference_window(model, gain, ReferenceState(x=s[:NX], e=s[NX:NX + NZ]),
+                             s[NX + NZ:].reshape(n + 1, NZ), feedforward)
+        cols.append(np.concatenate([w.x.reshape(-1), w.u.reshape(-1), w.next_state.e]))
+    return np.ascontiguousarray(np.column_stack(cols))
+
+
 class StateReference:
     """The reference layer with its state kept between outer steps.
 
@@ -175,6 +196,8 @@ class StateReference:
         self.cfg = cfg
         self.gain = reference_gain(model, cfg)
         self.state = ReferenceState.at(x0)
+        self._maps: dict[int, FloatArray] = {}
+        """:func:`reference_window_map` by window length."""
 
     def reset(self, x0: ArrayLike) -> None:
         """Restart the reference at ``x0`` with a zero integral."""
@@ -182,6 +205,22 @@ class StateReference:
 
     def step(self, z: ArrayLike) -> ReferenceWindow:
         """Produce the window for z~(t..t+N) and advance the state by one outer step."""
-        out = reference_window(self.model, self.gain, self.state, z, self.cfg.feedforward)
+        zz = np.asarray(z, dtype=float)
+        s = np.concatenate([self.state.x, self.state.e, zz.reshape(-1)])
+        if zz.ndim != 2 or zz.shape[1] != NZ or zz.shape[0] < 2 or not np.isfinite(s).all():
+            # The loop: it checks the shape, and keeps a NaN to the outputs it reaches (in the
+            # product it would reach every one).
+            out = reference_window(self.model, self.gain, self.state, zz, self.cfg.feedforward)
+        else:
+            n = zz.shape[0] - 1
+            M = self._maps.get(n)
+            if M is None:
+                M = self._maps[n] = reference_window_map(self.model, self.gain, n,
+                                                         self.cfg.feedforward)
+            y = M @ s
+            xs = y[:NX * (n + 1)].reshape(n + 1, NX)
+            us = y[NX * (n + 1):NX * (n + 1) + NU * n].reshape(n, NU)
+            out = ReferenceWindow(x=xs, u=us,
+                                  next_state=ReferenceState(x=xs[1].copy(), e=y[-NZ:].copy()))
         self.state = out.next_state
         return out

@@ -83,6 +83,26 @@ def test_reference_layer_is_consistent_with_the_nominal_model_and_shifts():
     assert np.allclose(w2.x[: N - 1], w.x[1:N]) and np.allclose(w2.u[: N - 2], w.u[1: N - 1])
 
 
+@pytest.mark.parametrize("ff", [True, False])
+def test_reference_layer_matrix_equals_the_loop_and_keeps_its_nan_semantics(ff):
+    m = double_integrator(1.0)
+    rng = np.random.default_rng(3)
+    sr = StateReference(m, ReferenceConfig(feedforward=ff), [50.0, 20.0, -40.0, 5.0])
+    for _ in range(5):
+        st = sr.state
+        z = line(0, N, v=(30.0, -8.0), p0=(4000.0, -2500.0)) + rng.normal(0, 20, (N + 1, 2))
+        w = sr.step(z)
+        ref = reference_window(m, sr.gain, st, z, ff)
+        for a, b in ((w.x, ref.x), (w.u, ref.u), (sr.state.x, ref.next_state.x),
+                     (sr.state.e, ref.next_state.e)):
+            assert np.allclose(a, b, rtol=1e-10, atol=1e-8)
+    # A NaN point reaches only the outputs downstream of it, as in the loop.
+    z = line(0, N)
+    z[N] = np.nan
+    w = StateReference(m, ReferenceConfig(feedforward=ff), [0.0, 30.0, 0.0, 10.0]).step(z)
+    assert np.isfinite(w.x[0]).all() and np.isfinite(w.u[0]).all()
+
+
 def test_paper_law_without_feedforward_lags_a_ramp():
     m = double_integrator(1.0)
     sr = StateReference(m, ReferenceConfig(feedforward=False), [0.0, 30.0, 0.0, 10.0])
@@ -150,6 +170,21 @@ def constrained_case(cfg: DMPCConfig):
     xr, ur = windows(cfg, [0.0, 30.0, 0.0, 0.0], line(0, N, v=(30.0, 0.0)))
     x = xr[0] + np.array([-10.0, -5.0, 8.0, 3.0])
     return x, xr, ur
+
+
+@pytest.mark.parametrize("free", [True, False])
+def test_condensed_qp_data_from_one_matrix_equal_their_definitions(free):
+    cfg = dataclasses.replace(DMPCConfig(), free_initial_state=free)
+    mpc = TubeMPC(cfg)
+    x, xr, ur = constrained_case(cfg)
+    xr = xr + np.array([3000.0, 0.0, -1200.0, 0.0])  # far from the origin, as in flight
+    x = x + np.array([3000.0, 0.0, -1200.0, 0.0])
+    prob, yoff = mpc._problem(x, xr, ur)
+    yoff_d, f_d, const_d = mpc._terms(x, xr, ur)
+    assert np.allclose(yoff, yoff_d, rtol=1e-9, atol=1e-7)
+    assert np.allclose(prob.f, f_d, rtol=1e-9, atol=1e-6)
+    assert np.allclose(prob.hi, mpc._hi0 - const_d, rtol=1e-9, atol=1e-6)
+    assert np.allclose(prob.lo, mpc._lo0 - const_d, rtol=1e-9, atol=1e-6)
 
 
 def test_solvers_agree_on_a_constrained_case():
