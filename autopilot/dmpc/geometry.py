@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Iterable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -144,18 +145,34 @@ def avoidance_halfplane(
     c : float
         Offset; the new point must satisfy ``n . z >= c``.
     """
-    # (6) in plain floats (called for every hazard of every step): rho_k = n_k . (z_prev - c)
-    # - d, so the selected edge is the first maximiser of n_k . (z_prev - c), as np.argmax.
     cx, cy = (float(v) for v in np.asarray(centre, dtype=float).reshape(2))
     zx, zy = (float(v) for v in np.asarray(z_prev, dtype=float).reshape(2))
+    nx, ny, c = avoidance_edge(cx, cy, float(radius), int(edges), zx, zy, float(phase_rad))
+    return np.array([nx, ny]), c
+
+
+def avoidance_edge(cx: float, cy: float, radius: float, edges: int, zx: float, zy: float,
+                   phase_rad: float = 0.0) -> tuple[float, float, float]:
+    """:func:`avoidance_halfplane` in plain floats: ``(n_x, n_y, c)`` for the circle at
+    ``(cx, cy)`` and the previous point ``(zx, zy)`` (the reference layer's hot path)."""
+    # rho_k = n_k . (z_prev - c) - d is a cosine in k, peaking at the normal nearest the
+    # direction of z_prev - c: only that normal and its two neighbours can be the maximiser,
+    # taken first-first as np.argmax.
+    normals = _normal_pairs(edges, phase_rad)
+    vx, vy = zx - cx, zy - cy
+    if math.hypot(vx, vy) > 1e-9 * (1.0 + math.hypot(cx, cy) + math.hypot(zx, zy)):
+        k0 = round((math.atan2(vy, vx) - phase_rad) * edges / (2.0 * math.pi)) % edges
+        cand: Iterable[int] = sorted({(k0 - 1) % edges, k0, (k0 + 1) % edges})
+    else:  # z_prev at the centre: every edge ties up to rounding; scan them all
+        cand = range(edges)
     best_k, best = 0, -math.inf
-    normals = _normal_pairs(int(edges), float(phase_rad))
-    for k, (nx, ny) in enumerate(normals):
-        r = (nx * zx + ny * zy) - ((nx * cx + ny * cy) + radius)  # rho_k, first max kept
+    for k in cand:
+        nx, ny = normals[k]
+        r = (nx * zx + ny * zy) - ((nx * cx + ny * cy) + radius)  # rho_k
         if r > best:
             best_k, best = k, r
     nx, ny = normals[best_k]
-    return np.array([nx, ny]), float((nx * cx + ny * cy) + radius)
+    return nx, ny, (nx * cx + ny * cy) + radius
 
 
 @functools.lru_cache(maxsize=64)
@@ -196,6 +213,16 @@ def performance_region(
         at ``d_min`` (``dmin``), the ``m`` chords (``chord0..``). Use :func:`region_labels`.
     """
     px, py = (float(v) for v in np.asarray(p, dtype=float).reshape(2))
+    rows, rhs = performance_region_rows(px, py, theta_rad, d_min, d_max, max_turn_rad, chords)
+    return np.array(rows), np.array(rhs)
+
+
+def performance_region_rows(
+    px: float, py: float, theta_rad: float, d_min: float, d_max: float, max_turn_rad: float,
+    chords: int,
+) -> tuple[list[tuple[float, float]], list[float]]:
+    """:func:`performance_region` as plain lists ``([(H_k0, H_k1)...], [h_k...])`` for the
+    previous point ``(px, py)`` (the reference layer's hot path)."""
     psi = min(max(float(max_turn_rad), 0.0), MAX_TURN_LIMIT_RAD)
     m = max(2, 2 * math.ceil(chords / 2))
     # Plain floats, one array at the end: this runs every step.
@@ -216,7 +243,7 @@ def performance_region(
         ux, uy = math.cos(mid), math.sin(mid)
         rows.append((ux, uy))
         rhs.append(ux * px + uy * py + reach)
-    return np.array(rows), np.array(rhs)
+    return rows, rhs
 
 
 def region_labels(chords: int) -> list[str]:

@@ -30,6 +30,7 @@ Applied input (19): ``u = u^(t|t) + K (x(t) - x^(t))``, clipped into U as a last
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
@@ -495,11 +496,15 @@ class TubeMPC:
         x_hat = xr + D
         u_hat = ur + V
         u = self._clip(u_hat[0] + self.K @ (x - x_hat[0]))
-        if not (np.isfinite(u).all() and np.isfinite(x_hat).all()):
+        if not math.isfinite(float(u.sum()) + float(x_hat.sum())):
             return None
         self._plan = (x_hat, u_hat)
         self._shifts = 0
-        cost = float(Y @ self._W @ Y)
+        # Y' W Y by W's blocks (Q per stage, P terminal, R per input): W itself (N = 20:
+        # 124 x 124) costs more to read than the arithmetic.
+        Dn = D[:n]
+        cost = float(((Dn @ self.Q) * Dn).sum() + D[n] @ self.tube.P @ D[n]
+                     + ((V @ self.R) * V).sum())
         return MPCResult(
             applied_u=u, x_hat0=x_hat[0].copy(), u_hat=u_hat, x_hat=x_hat,
             status=SolveStatus.OPTIMAL, solve_time_s=res.solve_time_s, fallback=False,
@@ -553,9 +558,9 @@ class TubeMPC:
 
     def _clip(self, u: FloatArray) -> FloatArray:
         """Scale ``u`` radially into U (keeps its direction, i.e. the turn's sense)."""
-        if not np.all(np.isfinite(u)):
+        if not math.isfinite(float(u.sum())):
             return np.zeros(NU)
-        s = float(np.max(self._Gu_full @ u)) / self.config.a_max
+        s = float((self._Gu_full @ u).max()) / self.config.a_max
         return u / s if s > 1.0 else u.copy()
 
     def reset(self) -> None:

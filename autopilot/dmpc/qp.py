@@ -33,7 +33,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -166,14 +166,15 @@ def _finish(
     dt = clock() - t0
     if ok and x is not None:
         z = np.asarray(x, dtype=float).reshape(-1)
-        if z.shape == (problem.n,) and np.isfinite(z).all() and problem.is_feasible(z, FEAS_TOL):
+        if (z.shape == (problem.n,) and math.isfinite(z.sum())
+                and problem.is_feasible(z, FEAS_TOL)):
             active: tuple[int, ...] = ()
             if lam is not None:
-                la = np.asarray(lam, dtype=float).reshape(-1)
+                la = np.abs(np.asarray(lam, dtype=float).reshape(-1))
                 if la.shape == (problem.m,):
-                    scale = 1e-9 * max(1.0, float(np.max(np.abs(la), initial=0.0)))
-                    active = tuple(int(i) for i in np.flatnonzero(np.abs(la) > scale))
-            obj = float(0.5 * z @ problem.H @ z + problem.f @ z)
+                    scale = 1e-9 * max(1.0, float(la.max(initial=0.0)))
+                    active = tuple(np.flatnonzero(la > scale).tolist())
+            obj = float(0.5 * (z @ (problem.H @ z)) + problem.f @ z)
             return QPResult(SolveStatus.OPTIMAL, z, obj, dt, iterations, active, name, message)
         message += " (solution rejected: non-finite or infeasible)"
         infeasible = False
@@ -225,16 +226,19 @@ class DaqpSolver:
         known = problem.H is self._src[0] and problem.A is self._src[1]
         if not (problem.is_finite_vectors() if known else problem.is_finite()):
             return _bad_data(problem, self.name, t0, self.clock)
-        bu = np.clip(problem.hi, -DAQP_INF, DAQP_INF)
-        bl = np.clip(problem.lo, -DAQP_INF, DAQP_INF)
         try:
             if self._same_structure(problem):
                 assert self._f is not None and self._bu is not None and self._bl is not None
                 np.copyto(self._f, problem.f)
-                np.copyto(self._bu, bu)
-                np.copyto(self._bl, bl)
+                # Clipped into the buffers DAQP holds (ufuncs: np.clip's wrapper costs more).
+                np.minimum(np.maximum(problem.hi, -DAQP_INF, out=self._bu), DAQP_INF,
+                           out=self._bu)
+                np.minimum(np.maximum(problem.lo, -DAQP_INF, out=self._bl), DAQP_INF,
+                           out=self._bl)
                 flag = self._model.update(f=self._f, bupper=self._bu, blower=self._bl)
             else:
+                bu = np.clip(problem.hi, -DAQP_INF, DAQP_INF)
+                bl = np.clip(problem.lo, -DAQP_INF, DAQP_INF)
                 self._H = np.ascontiguousarray(problem.H, dtype=float).copy()
                 self._A = np.ascontiguousarray(problem.A, dtype=float).copy()
                 self._f = np.ascontiguousarray(problem.f, dtype=float).copy()
@@ -458,7 +462,7 @@ class PlanarSolver:
         i00, i01, i11 = p11 / det, -p01 / det, p00 / det  # P^-1
         u0, u1 = -(i00 * f0 + i01 * f1), -(i01 * f0 + i11 * f1)
         return PlanarState((p00, p01, p11, f0, f1, i00, i01, i11, u0, u1), u0, u1, -1, -1,
-                           (), (), (), None, "")
+                           (), None, "")
 
     def add_rows(self, st: PlanarState, new: Sequence[tuple[float, float, float, int]]
                  ) -> PlanarState:
@@ -469,20 +473,20 @@ class PlanarSolver:
         once. ``st`` is not changed."""
         if st.status is not None:
             return st
-        # One sum catches any NaN or infinity (inf - inf is NaN); only a sum beyond 1e308 of
-        # finite rows would be refused wrongly, and is no waypoint problem.
-        if not math.isfinite(sum(g0 + g1 + hh for g0, g1, hh, _ in new)):
-            return PlanarState.failed(SolveStatus.FAILED, "non-finite problem data")
         _, _, _, _, _, i00, i01, i11, u0, u1 = st.data
         rows = st.rows + tuple(new)
-        tols = st.tols + tuple(PLANAR_TOL * (1.0 + abs(hh)) for _, _, hh, _ in new)
-        l1 = st.l1 + tuple(abs(g0) + abs(g1) for g0, g1, _, _ in new)  # the parallel test
         z0, z1, line, clamp = st.z0, st.z1, st.line, st.clamp
+        # Tolerances are computed where used: a row is met within PLANAR_TOL (1 + |h|), and
+        # a row is parallel to another within 1e-12 of their norms. (Each is used about once;
+        # lists of them cost more than they save.)
         for k in range(len(st.rows), len(rows)):
             g0, g1, hk, _ = rows[k]
             r = g0 * z0 + g1 * z1 - hk
-            if r <= tols[k]:
+            if -math.inf < r < math.inf and r <= PLANAR_TOL * (1.0 + abs(hk)):
                 continue
+            # With z finite, a NaN or infinity anywhere in the row makes r NaN or infinite.
+            if not math.isfinite(r):
+                return PlanarState.failed(SolveStatus.FAILED, "non-finite problem data")
             # The optimum moves onto line k: project u onto it, clamp by rows 0..k-1.
             w0, w1 = i00 * g0 + i01 * g1, i01 * g0 + i11 * g1  # P^-1 g
             gpg = g0 * w0 + g1 * w1
@@ -496,8 +500,8 @@ class PlanarSolver:
             for j in range(k):
                 a0, a1, hj, _ = rows[j]
                 a = a0 * d0 + a1 * d1
-                b = hj - (a0 * c0 + a1 * c1) + tols[j]
-                lim = eps * l1[j]
+                b = hj - (a0 * c0 + a1 * c1) + PLANAR_TOL * (1.0 + abs(hj))
+                lim = eps * (abs(a0) + abs(a1))
                 if -lim <= a <= lim:
                     if b < 0.0:  # parallel to line k and excluding it
                         return PlanarState.failed(SolveStatus.INFEASIBLE,
@@ -518,7 +522,7 @@ class PlanarSolver:
             a0, a1, hj, _ = rows[j]
             dd = g0 * a1 - g1 * a0
             z0, z1, clamp = (hk * a1 - hj * g1) / dd, (g0 * hj - a0 * hk) / dd, j
-        return PlanarState(st.data, z0, z1, line, clamp, rows, tols, l1, None, "")
+        return PlanarState(st.data, z0, z1, line, clamp, rows, None, "")
 
     def result(self, st: PlanarState, t0: float) -> QPResult:
         """The :class:`QPResult` of a state (``t0``: when the solve began, by ``clock``)."""
@@ -545,9 +549,9 @@ class PlanarSolver:
                         len(act), active, self.name, "optimal")
 
 
-@dataclass(frozen=True, slots=True)
-class PlanarState:
-    """:class:`PlanarSolver`'s state after some rows: their optimum and the rows taken."""
+class PlanarState(NamedTuple):
+    """:class:`PlanarSolver`'s state after some rows: their optimum and the rows taken (a
+    named tuple: made for every QP of a step, and cheap so)."""
 
     data: tuple[float, ...]
     """``(p00, p01, p11, f0, f1, P^-1 entries i00, i01, i11, unconstrained u0, u1)``."""
@@ -558,15 +562,13 @@ class PlanarState:
     clamp: int
     """Second row through the optimum, a vertex (-1: none)."""
     rows: tuple[tuple[float, float, float, int], ...]
-    tols: tuple[float, ...]
-    l1: tuple[float, ...]
     status: SolveStatus | None
     """None while solvable; INFEASIBLE or FAILED once not (later rows change nothing)."""
     message: str
 
     @staticmethod
     def failed(status: SolveStatus, message: str) -> PlanarState:
-        return PlanarState((), math.nan, math.nan, -1, -1, (), (), (), status, message)
+        return PlanarState((), math.nan, math.nan, -1, -1, (), status, message)
 
 
 SOLVER_NAMES: dict[int, str] = {

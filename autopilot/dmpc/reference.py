@@ -56,6 +56,7 @@ from autopilot.dmpc import geometry as geo
 from autopilot.dmpc.qp import (
     SOLVER_NAMES,
     PlanarSolver,
+    PlanarState,
     QPProblem,
     QPSolver,
     SolveStatus,
@@ -323,7 +324,7 @@ def _finite(*xs: object) -> bool:
             # A NaN or infinity in a flat tuple of numbers makes its sum non-finite; anything
             # else (nested, not numbers, or a finite sum overflowing) goes to numpy below.
             try:
-                if math.isfinite(sum(x)):  # type: ignore[arg-type]
+                if math.isfinite(sum(x)):  # type: ignore[call-overload]
                     continue
             except TypeError:
                 pass
@@ -547,7 +548,8 @@ def _hazard_row(hz: _Hazard, right_rule: bool, own_step: tuple[float, float],
     """
     if hz.is_obstacle:
         n, c = _obstacle_edge(hz)
-        return (-float(n[0]), -float(n[1])), -c
+        nx, ny = n.tolist()
+        return (-nx, -ny), -c
     cx, cy = hz.cx, hz.cy
     rng = math.hypot(cx, cy)
     los = math.atan2(-cy, -cx)  # from the hazard to us
@@ -557,15 +559,12 @@ def _hazard_row(hz: _Hazard, right_rule: bool, own_step: tuple[float, float],
     return (-nx, -ny), -((nx * cx + ny * cy) + hz.radius)
 
 
-_ORIGIN = np.zeros(2)
-_ORIGIN.setflags(write=False)
-
-
 def _obstacle_edge(hz: _Hazard) -> tuple[Array, float]:
     """(6)-(7) for an obstacle from the previous point (the origin): ``n . w >= c``. Selected
     once per hazard: the row (1b), the look-ahead and the fallback all use it."""
     if hz.edge is None:
-        hz.edge = geo.avoidance_halfplane((hz.cx, hz.cy), hz.radius, hz.edges, _ORIGIN)
+        nx, ny, c = geo.avoidance_edge(hz.cx, hz.cy, hz.radius, hz.edges, 0.0, 0.0)
+        hz.edge = (np.array([nx, ny]), c)
     return hz.edge
 
 
@@ -591,30 +590,39 @@ class _StepQP:
         return [(g0, g1, hv, k0 + k) for k, ((g0, g1), hv) in enumerate(zip(G, h, strict=True))
                 if not (hv >= 0.0 and math.hypot(g0, g1) * r_b <= hv)]
 
-    def prefix(self, G: Sequence[tuple[float, float]], h: Sequence[float]) -> object:
+    def prefix(self, G: Sequence[tuple[float, float]], h: Sequence[float]) -> _Prefix:
         """Rows shared by several QPs, for :meth:`solve`."""
         if self.planar is None:
-            return (list(G), list(h))
+            return _Prefix(list(G), list(h), None)
         t0 = self.planar.clock()
         st = self.planar.add_rows(self._start, self._rows(G, h, 0))
         self.clock[0] += self.planar.clock() - t0
-        return (st, len(G))
+        return _Prefix(list(G), list(h), st)
 
-    def solve(self, pre: object, G: Sequence[tuple[float, float]] = (),
+    def solve(self, pre: _Prefix, G: Sequence[tuple[float, float]] = (),
               h: Sequence[float] = ()) -> Array | None:
         """The optimum over the rows of ``pre`` and ``G w <= h``; None if infeasible or failed."""
-        if self.planar is None:
-            G0, h0 = pre  # type: ignore[misc]
-            Ga = np.array([*G0, *G], dtype=float).reshape(-1, 2)
-            return _solve_qp(self.P, self.q, *_needed(Ga, np.array([*h0, *h], dtype=float),
-                                                      self.r_b), self.solver, self.clock)
-        st, n0 = pre  # type: ignore[misc]
+        if self.planar is None or pre.state is None:
+            Ga = np.array([*pre.G, *G], dtype=np.float64).reshape(-1, 2)
+            ha = np.array([*pre.h, *h], dtype=np.float64)
+            return _solve_qp(self.P, self.q, *_needed(Ga, ha, self.r_b), self.solver, self.clock)
         t0 = self.planar.clock()
-        res = self.planar.result(self.planar.add_rows(st, self._rows(G, h, n0)), t0)
+        res = self.planar.result(self.planar.add_rows(pre.state, self._rows(G, h, len(pre.G))),
+                                 t0)
         self.clock[0] += res.solve_time_s
         if res.status is not SolveStatus.OPTIMAL or res.solution is None:
             return None
         return res.solution
+
+
+@dataclass(frozen=True, slots=True)
+class _Prefix:
+    """Rows shared by a stage's QPs (:meth:`_StepQP.prefix`); ``state``: the planar solver's
+    optimum over them (None for other back ends)."""
+
+    G: list[tuple[float, float]]
+    h: list[float]
+    state: PlanarState | None
 
 
 def _solve_qp(
@@ -755,14 +763,13 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         notes.append("heading:north")
 
     psi = cfg.max_turn_rad
-    zero = np.zeros(2)
     # The leader of a formation cruises below the top speed so that followers can catch up
     # and fly the outside of its turns.
     d_hi = cfg.d_max
     if is_leader and formation is not None:
         d_hi = max(min(cfg.v_lead_m_s, cfg.v_max_m_s) * cfg.tau_s, cfg.d_min * 1.001)
-    HB, hB = geo.performance_region(zero, theta, cfg.d_min, d_hi, psi, cfg.chords)
-    rows_b = _Rows.of(HB, hB, geo.region_labels(cfg.chords))
+    rows_b = _Rows(*geo.performance_region_rows(0.0, 0.0, theta, cfg.d_min, d_hi, psi,
+                                                cfg.chords), geo.region_labels(cfg.chords))
 
     # --- hazards (relative to p), (1a) and (1b)
     hazards: list[_Hazard] = []
@@ -819,14 +826,12 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
 
     # --- (1d)
     rows_z = _Rows()
-    Hz = hz_ = None
     if inp.region_z is not None:
         Hz, hz_ = (np.asarray(a, dtype=float) for a in inp.region_z)
-        if Hz.ndim == 2 and Hz.shape[1] == 2 and hz_.shape == (Hz.shape[0],) and _finite(Hz, hz_):
-            hz_ = hz_ - Hz @ p
-            rows_z = _Rows.of(Hz, hz_, _z_labels(Hz.shape[0]))
+        if (Hz.ndim == 2 and Hz.shape[1] == 2 and hz_.shape == (Hz.shape[0],)
+                and (math.isfinite(float(Hz.sum()) + float(hz_.sum())) or _finite(Hz, hz_))):
+            rows_z = _Rows.of(Hz, hz_ - Hz @ p, _z_labels(Hz.shape[0]))
         else:
-            Hz = hz_ = None
             notes.append("1d:invalid")
 
     # The turn the look-ahead may count on. B allows +-psi per step, but (1d) may allow less:
@@ -838,8 +843,9 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # entered it). So the slices span the turn B and Z allow together, and the turn radius is
     # the present step length over that turn.
     psi_look, r_turn = psi, d_hi / max(psi, 1e-6)
-    if Hz is not None and hz_ is not None:
-        psi_look = _max_turn_in(np.vstack((HB, Hz)), np.concatenate((hB, hz_)), theta, psi)
+    if rows_z.labels:
+        psi_look = _max_turn_in(np.array(rows_b.G + rows_z.G), np.array(rows_b.h + rows_z.h),
+                                theta, psi)
         d_ref = min(max(step_len if step_ok else d_hi, cfg.d_min), d_hi)
         r_turn = max(r_turn, d_ref / max(psi_look, 1e-3))
 
@@ -848,24 +854,24 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     rows_e = _Rows()
     e_edges: list[tuple[Array, float, str]] = []  # (n, c): n . w >= c, for the look-ahead
     if is_leader and formation is not None:
-        obs_rel = [(ob, obstacle_centre(ob, inp.point_time_s) - p, obstacle_speed(ob))
-                   for ob in obstacles]
+        obs_rel = [(ob, (oc := obstacle_centre(ob, inp.point_time_s).tolist())[0] - px,
+                    oc[1] - py, obstacle_speed(ob)) for ob in obstacles]
         for sl in formation.slots:
             if sl.uav_id == inp.uav_id or not _finite(sl.l_m, sl.alpha_deg):
                 continue
             turning = formation.frame == "leader_course"
             a = math.radians(sl.alpha_deg) + (theta if turning else 0.0)
-            off = sl.l_m * geo.unit(a)
+            ox, oy = sl.l_m * math.cos(a), sl.l_m * math.sin(a)
             lin = 2.0 * abs(sl.l_m) * math.sin(0.5 * psi) if turning else 0.0
             fp = next((nb for nb in neighbours if nb.uav_id == sl.uav_id), None)
             r_f, d_f = (fp.radius_m, fp.delta_m) if fp is not None else (cfg.r_uav_m, cfg.delta_m)
-            for ob, c_rel, v_ob in obs_rel:
+            for ob, rcx, rcy, v_ob in obs_rel:
                 d = ob.radius_m + r_f + d_f + v_ob * cfg.tau_s + lin
-                n, cc = geo.avoidance_halfplane(c_rel, d, cfg.edges_obs, off)
+                nx, ny, cc = geo.avoidance_edge(rcx, rcy, d, cfg.edges_obs, ox, oy)
                 lab = f"1e:uav{sl.uav_id}:obs{ob.obstacle_id}"
-                ce = cc - float(n[0] * off[0] + n[1] * off[1])
-                rows_e.add((-float(n[0]), -float(n[1])), -ce, lab)
-                e_edges.append((n, ce, lab))
+                ce = cc - (nx * ox + ny * oy)
+                rows_e.add((-nx, -ny), -ce, lab)
+                e_edges.append((np.array([nx, ny]), ce, lab))
 
     # --- cost: gamma |w|^2 + (w - g)' T (w - g), w = z - p
     t0_, t1_ = (float(v) for v in cfg.t_gain)
@@ -943,12 +949,14 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     def solve(
         rows: _Rows, look_obs: bool, look_e: bool, look_vo: bool, soft: bool = False
     ) -> tuple[Array, _Rows] | None:
+        rows_ = rows
         if look_vo:
             rr0 = _Rows()
             rr0.extend(rows)
             rr0.extend(rows_look)
             rows = rr0
-        look_e = look_e and bool(e_edges) and any(lab.startswith("1e:") for lab in rows.labels)
+        # (1e)'s look-ahead goes with (1e)'s rows: only the stages with every row have them.
+        look_e = look_e and bool(e_edges) and rows_ is full
         pre = sq.prefix(rows.G, rows.h)
         if not ((look_obs and has_obs) or look_e):
             w = sq.solve(pre)
@@ -974,7 +982,9 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             both.add(first.G[1], 0.0, first.labels[1])
             w = sq.solve(pre, both.G[-2:], both.h[-2:])
             return None if w is None else (w, both)
-        best: tuple[float, Array, _Rows] | None = None
+        # The cheapest slice: (cost, w, its rows, how many of them count: a soft slice keeps
+        # only its two direction rows hard). Its rows are joined once, at the end.
+        best: tuple[float, Array, _Rows, int] | None = None
         for extra in slices:
             if soft and len(extra.labels) > 2:
                 # The look-ahead rows (not the slice's two direction rows) with one slack,
@@ -987,20 +997,22 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                     w, sl = got_s
                     c_ = cost(w) + 0.5 * soft_weight * sl * sl
                     if best is None or c_ < best[0] - 1e-9:
-                        hard = _Rows()
-                        hard.extend(rows)
-                        hard.G += extra.G[:2]
-                        hard.h += extra.h[:2]
-                        hard.labels += extra.labels[:2]
-                        best = (c_, w, hard)
+                        best = (c_, w, extra, 2)
                 continue
             w = sq.solve(pre, extra.G, extra.h)
-            if w is not None and (best is None or cost(w) < best[0] - 1e-9):
-                rr = _Rows()
-                rr.extend(rows)
-                rr.extend(extra)
-                best = (cost(w), w, rr)
-        return None if best is None else (best[1], best[2])
+            if w is not None:
+                c_ = cost(w)
+                if best is None or c_ < best[0] - 1e-9:
+                    best = (c_, w, extra, len(extra.labels))
+        if best is None:
+            return None
+        _, w, extra, k = best
+        rr = _Rows()
+        rr.extend(rows)
+        rr.G += extra.G[:k]
+        rr.h += extra.h[:k]
+        rr.labels += extra.labels[:k]
+        return w, rr
 
     # Relaxation order, by priority: own obstacle look-ahead (safety) > (1e) > the look-ahead
     # for aircraft and formation points; the paper's problem without any look-ahead last.
@@ -1037,10 +1049,11 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             got = solve(rows, lo_, le_, lv_, so_)
             if got is not None:
                 w, used = got
-                G, h = used.arrays()
-                thr = -1e-5 * (1.0 + float(np.max(np.abs(h))))
-                act = tuple(lab for lab, r in zip(used.labels, (G @ w - h).tolist(), strict=True)
-                            if r > thr)
+                w0, w1 = w.tolist()
+                thr = -1e-5 * (1.0 + max(map(abs, used.h), default=0.0))
+                act = tuple(lab for lab, (g0, g1), hv in zip(used.labels, used.G, used.h,
+                                                             strict=True)
+                            if g0 * w0 + g1 * w1 - hv > thr)
                 return WaypointResult(status, p + w, qp_time[0], act,
                                        n_constraints, target.copy() if target is not None
                                        else p + w, tuple(notes), n_near)

@@ -187,6 +187,16 @@ def test_condensed_qp_data_from_one_matrix_equal_their_definitions(free):
     assert np.allclose(prob.lo, mpc._lo0 - const_d, rtol=1e-9, atol=1e-6)
 
 
+def test_reported_cost_is_the_cost_15_of_the_plan():
+    cfg = DMPCConfig(dz=20.0)
+    mpc = TubeMPC(cfg)
+    x, xr, ur = constrained_case(cfg)
+    res = mpc.step(x, xr, ur)
+    assert res.status is SolveStatus.OPTIMAL
+    Y = np.concatenate([(res.x_hat - xr).reshape(-1), (res.u_hat - ur).reshape(-1)])
+    assert res.cost == pytest.approx(float(Y @ mpc._W @ Y), rel=1e-9)
+
+
 def test_solvers_agree_on_a_constrained_case():
     cfg = DMPCConfig(dz=20.0)
     sols = {}

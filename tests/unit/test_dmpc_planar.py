@@ -209,3 +209,37 @@ def test_a_far_obstacle_changes_no_waypoint(slices: int) -> None:
         assert a.status is b.status is WaypointStatus.OPTIMAL
         assert np.allclose(a.point, b.point, rtol=0.0, atol=1e-9), k
         assert a.n_constraints == b.n_constraints + 1  # the row (1b) is still counted
+
+
+def test_resumed_from_a_prefix_gives_the_optimum_of_all_the_rows() -> None:
+    # The slices of a stage share their first rows: add_rows resumes Seidel's method from
+    # the prefix's optimum instead of solving afresh; the result must be the same.
+    rng = np.random.default_rng(11)
+    solver = PlanarSolver()
+    seen = {SolveStatus.OPTIMAL: 0, SolveStatus.INFEASIBLE: 0}
+    for _ in range(600):
+        prob = _random_problem(rng, feasible=bool(rng.random() < 0.7))
+        H = (float(prob.H[0, 0]), float(prob.H[0, 1]), float(prob.H[1, 1]))
+        f = (float(prob.f[0]), float(prob.f[1]))
+        rows = [(float(a), float(b), float(hh), k)
+                for k, ((a, b), hh) in enumerate(zip(prob.A, prob.hi, strict=True))]
+        cut = int(rng.integers(0, len(rows) + 1))
+        whole = solver.solve_rows(H, f, rows)
+        resumed = solver.result(solver.add_rows(solver.add_rows(solver.begin(H, f), rows[:cut]),
+                                                rows[cut:]), 0.0)
+        assert resumed.status is whole.status
+        seen[whole.status] = seen.get(whole.status, 0) + 1
+        if whole.status is SolveStatus.OPTIMAL:
+            assert np.array_equal(resumed.solution, whole.solution)
+            assert resumed.active == whole.active
+    assert seen[SolveStatus.OPTIMAL] > 100 and seen[SolveStatus.INFEASIBLE] > 50, seen
+
+
+def test_a_non_finite_row_fails_rather_than_being_taken_as_met() -> None:
+    solver = PlanarSolver()
+    for bad in ((math.nan, 1.0, 5.0), (1.0, 0.0, math.inf), (math.inf, 0.0, 1.0),
+                (0.0, 1.0, -math.inf)):
+        res = solver.solve_rows((2.0, 0.0, 2.0), (-4.0, 0.0), [(1.0, 0.0, 10.0, 0),
+                                                               (*bad, 1)])
+        assert res.status is SolveStatus.FAILED, bad
+        assert "non-finite" in res.message

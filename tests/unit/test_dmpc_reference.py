@@ -485,3 +485,22 @@ def test_region_z_limits_the_look_ahead_turn() -> None:
         assert not r.is_fallback, (k, r.status)
         worst = min(worst, float(np.linalg.norm(r.point - np.array(ob.centre_ne_m))))
     assert worst >= ob.radius_m + cfg.r_uav_m + cfg.delta_m - 1e-6
+
+
+def test_edge_selection_is_the_argmax_of_rho_6_on_random_geometry() -> None:
+    # geometry.avoidance_edge checks only the normal nearest the direction from the centre and
+    # its two neighbours (rho is a cosine in the edge index): it must agree with the full
+    # argmax of (6) over every edge.
+    rng = np.random.default_rng(5)
+    for _ in range(5000):
+        edges = int(rng.integers(3, 40))
+        phase = float(rng.uniform(-3.0, 3.0)) if rng.random() < 0.3 else 0.0
+        c = rng.normal(0.0, 500.0, 2)
+        z = rng.normal(0.0, 500.0, 2) if rng.random() < 0.95 else c.copy()
+        d = float(rng.uniform(1.0, 600.0))
+        n, cc = geo.avoidance_halfplane(c, d, edges, z, phase)
+        normals, offsets = geo.circumscribed_polytope(c, d, edges, phase)
+        rho = geo.rho(normals, offsets, z)
+        k = [i for i in range(edges) if np.allclose(normals[i], n)][0]
+        assert rho[k] >= rho.max() - 1e-9 * (1.0 + abs(rho.max()))
+        assert cc == pytest.approx(offsets[k], rel=1e-12, abs=1e-9)
