@@ -521,7 +521,7 @@ class _Hazard:
     """The true minimum: ``R_i + R_j + travel`` for an aircraft (travel: the cover of its next
     point, never given up), ``R_obs + R_i`` for an obstacle; a fallback never plans inside it
     while B has a point outside."""
-    edge: tuple[Array, float] | None = field(default=None, compare=False, repr=False)
+    edge: tuple[float, float, float] | None = field(default=None, compare=False, repr=False)
     """Memo of :func:`_obstacle_edge`."""
 
     @property
@@ -547,8 +547,7 @@ def _hazard_row(hz: _Hazard, right_rule: bool, own_step: tuple[float, float],
     head-on, as the rules of the air have both aircraft do.
     """
     if hz.is_obstacle:
-        n, c = _obstacle_edge(hz)
-        nx, ny = n.tolist()
+        nx, ny, c = _obstacle_edge(hz)
         return (-nx, -ny), -c
     cx, cy = hz.cx, hz.cy
     rng = math.hypot(cx, cy)
@@ -559,12 +558,12 @@ def _hazard_row(hz: _Hazard, right_rule: bool, own_step: tuple[float, float],
     return (-nx, -ny), -((nx * cx + ny * cy) + hz.radius)
 
 
-def _obstacle_edge(hz: _Hazard) -> tuple[Array, float]:
-    """(6)-(7) for an obstacle from the previous point (the origin): ``n . w >= c``. Selected
-    once per hazard: the row (1b), the look-ahead and the fallback all use it."""
+def _obstacle_edge(hz: _Hazard) -> tuple[float, float, float]:
+    """(6)-(7) for an obstacle from the previous point (the origin): ``n . w >= c`` as ``(n_x,
+    n_y, c)``. Selected once per hazard: the row (1b), the look-ahead and the fallback all use
+    it."""
     if hz.edge is None:
-        nx, ny, c = geo.avoidance_edge(hz.cx, hz.cy, hz.radius, hz.edges, 0.0, 0.0)
-        hz.edge = (np.array([nx, ny]), c)
+        hz.edge = geo.avoidance_edge(hz.cx, hz.cy, hz.radius, hz.edges, 0.0, 0.0)
     return hz.edge
 
 
@@ -852,7 +851,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # --- (1e), leader only: z_form_f = z + off_f, off_f frozen at the previous direction (the
     # course of the new step differs by at most psi, so its error 2 l sin(psi/2) joins the radius).
     rows_e = _Rows()
-    e_edges: list[tuple[Array, float, str]] = []  # (n, c): n . w >= c, for the look-ahead
+    # (n, c, label): n . w >= c, for the look-ahead
+    e_edges: list[tuple[Array | tuple[float, float], float, str]] = []
     if is_leader and formation is not None:
         obs_rel = [(ob, (oc := obstacle_centre(ob, inp.point_time_s).tolist())[0] - px,
                     oc[1] - py, obstacle_speed(ob)) for ob in obstacles]
@@ -871,7 +871,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                 lab = f"1e:uav{sl.uav_id}:obs{ob.obstacle_id}"
                 ce = cc - (nx * ox + ny * oy)
                 rows_e.add((-nx, -ny), -ce, lab)
-                e_edges.append((np.array([nx, ny]), ce, lab))
+                e_edges.append(((nx, ny), ce, lab))
 
     # --- cost: gamma |w|^2 + (w - g)' T (w - g), w = z - p
     t0_, t1_ = (float(v) for v in cfg.t_gain)
@@ -937,10 +937,10 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # moving obstacle's edge comes towards us while we turn: its room is scaled up to 2x by
     # its closing speed.
     look_edges = [
-        (n, c, f"look:{hz.label}",
-         1.0 + min(max((float(n[0]) * hz.sx + float(n[1]) * hz.sy) / cfg.d_max, 0.0), 1.0))
+        ((nx, ny), c, f"look:{hz.label}",
+         1.0 + min(max((nx * hz.sx + ny * hz.sy) / cfg.d_max, 0.0), 1.0))
         for hz in hazards if hz.is_obstacle
-        for n, c in (_obstacle_edge(hz),)
+        for nx, ny, c in (_obstacle_edge(hz),)
     ]
 
     # Slices by (look_obs, look_e), with whether none of their look-ahead rows can bind.
@@ -966,7 +966,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         key = (look_obs, look_e)
         if key not in slice_cache:
             sl_ = _slice_rows(theta, psi_look, max(1, cfg.turn_slices), r_turn,
-                              look_edges if look_obs else [], e_edges if look_e else [])
+                              look_edges if look_obs else [], e_edges if look_e else [], d_hi)
             slice_cache[key] = (sl_, not any(_binds(g, hv, d_hi) for ex in sl_
                                              for g, hv in zip(ex.G[2:], ex.h[2:], strict=True)))
         slices, idle = slice_cache[key]
@@ -1102,14 +1102,22 @@ def _turn_margin(nx: float, ny: float, lo: float, hi: float, r_turn: float) -> f
 
 
 def _slice_rows(theta: float, psi: float, k: int, r_turn: float,
-                obs_edges: Sequence[tuple[Array, float, str, float]],
-                e_edges: Sequence[tuple[Array, float, str]]) -> list[_Rows]:
+                obs_edges: Sequence[tuple[Array | tuple[float, float], float, str, float]],
+                e_edges: Sequence[tuple[Array | tuple[float, float], float, str]],
+                r_b: float = math.inf
+                ) -> list[_Rows]:
     """The look-ahead rows of each of the ``k`` direction slices of ``[theta - psi, theta +
     psi]``: the slice's two direction rows, then every edge ``n . w >= c`` pushed out by the
     turn room from the slice's worst heading (``scale`` times it for an obstacle edge, whose
-    ``scale`` counts its closing speed), when that room is positive."""
-    edges = [(float(n[0]), float(n[1]), c, lab, scale) for n, c, lab, scale in obs_edges]
-    edges += [(float(n[0]), float(n[1]), c, f"look:{lab}", 1.0) for n, c, lab in e_edges]
+    ``scale`` counts its closing speed), when that room is positive.
+
+    An edge so far that even the largest room (``scale r_turn``) leaves its row holding
+    everywhere in B (radius ``r_b``: ``c + scale r_turn <= -r_b``) gets no rows: every QP
+    would drop them (:func:`_binds`), and far hazards cost nothing."""
+    edges = [(float(n[0]), float(n[1]), c, lab, scale) for n, c, lab, scale in obs_edges
+             if c + scale * r_turn > -r_b]
+    edges += [(float(n[0]), float(n[1]), c, f"look:{lab}", 1.0) for n, c, lab in e_edges
+              if c + r_turn > -r_b]
     out = []
     for i in range(k):
         lo = theta - psi + 2.0 * psi * i / k
@@ -1284,7 +1292,8 @@ def _fallback(
         out = np.full(points.shape[0], np.inf)
         hd = np.arctan2(points[:, 1], points[:, 0])
         for hz in obs:
-            n, c = _obstacle_edge(hz)
+            nx, ny, c = _obstacle_edge(hz)
+            n = np.array([nx, ny])
             scale = 1.0 + min(max(float(n @ hz.step) / max(d_ref, 1e-9), 0.0), 1.0)
             m = scale * _turn_margins(n, hd, hd, r_turn)
             out = np.minimum(out, points @ n - c - m)
