@@ -76,7 +76,8 @@ class Companion:
         self._first_step_us: int | None = None
         self._last_cmd: tuple[float, float] | None = None
         self._last_hb_us = -1_000_000_000
-        self._left_behind: set[int] = set()
+        self._left_behind: dict[int, float] = {}
+        """Neighbours planned around as stale, with the time of their newest plan then."""
         """Live neighbours not waited for, since their plans stopped (see _await_neighbours)."""
         self._capped: tuple[str, ...] = ()
         """Lost neighbours whose circle is held at DMPC_STALE_CAP_S (logged when it changes)."""
@@ -225,17 +226,20 @@ class Companion:
 
         A neighbour that is alive but silent (its autopilot died, its link is cut) is waited for
         once, DMPC_NBR_WAIT_S; then it is left behind, planned around as a stale neighbour, and
-        waited for again only once its plans are current again: one silent aircraft must not
-        stall the swarm at every step.
+        waited for again once its plans are current again, or as soon as they advance (it is
+        publishing again, only behind in time: after a network partition between hosts, each
+        side flew on alone and their simulated clocks drifted apart; waiting for it lets its
+        side catch up and the lockstep close again, tests/faults/test_network_cut.py). One
+        silent aircraft must not stall the swarm at every step.
         """
         behind = self._left_behind
 
         def ready(plans: dict[int, NeighbourPlan], live: set[int]) -> bool:
             for u in live:
-                current = u in plans and plans[u].time_s >= min_t
-                if current:
-                    behind.discard(u)
-                elif u not in behind:
+                p = plans.get(u)
+                if p is not None and p.time_s >= min_t:
+                    behind.pop(u, None)
+                elif u not in behind or (p is not None and p.time_s > behind[u]):
                     return False
             return True
 
@@ -247,12 +251,13 @@ class Companion:
             late |= self.bus.alive() - {self.instance} - set(self.bus.neighbours())
             log.warning("companion %d: no plan for t = %.2f s from %s within %g s; planning "
                         "around them as stale neighbours", self.instance, min_t,
-                        sorted(late - behind), self.params["DMPC_NBR_WAIT_S"])
-            behind |= late
+                        sorted(late - behind.keys()), self.params["DMPC_NBR_WAIT_S"])
+            plans = self.bus.neighbours()
+            behind.update({u: plans[u].time_s if u in plans else -math.inf for u in late})
 
     def _neighbours(self, t_s: float) -> tuple[list[NeighbourPlan], int]:
         # The previous step's plans, never a faster neighbour's plan for this step.
-        plans = self.bus.neighbours(not_after_s=t_s - 1e-6)
+        plans = self.bus.neighbours(not_after_s=t_s - 1e-6, ahead_s=1.5 * self.tau_us / 1e6)
         alive = self.bus.alive()
         stale = sum(1 for u, p in plans.items()
                     if u not in alive or t_s - p.time_s > 1.5 * self.tau_us / 1e6)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -220,17 +221,26 @@ class SwarmBus:
         """The outer step's internals, for the recorder and the GCS."""
         self._status_pub.put(wire.encode(status))
 
-    def neighbours(self, not_after_s: float | None = None) -> dict[int, NeighbourPlan]:
+    def neighbours(self, not_after_s: float | None = None,
+                   ahead_s: float = math.inf) -> dict[int, NeighbourPlan]:
         """Snapshot of every other aircraft's newest plan, or its newest stamped no later than
-        ``not_after_s`` (the previous step's, in lockstep)."""
+        ``not_after_s`` (the previous step's, in lockstep).
+
+        A neighbour with only newer plans gets none (the first step: a faster neighbour's plan
+        for this step would make the run depend on scheduling), unless even its oldest is more
+        than ``ahead_s`` newer: no lockstep neighbour is that far ahead, only one whose host
+        flew on alone through a partition; then its oldest plan, so that it is still avoided
+        while the clocks close up again."""
         with self._lock:
             if not_after_s is None:
                 return dict(self._plans)
             out = {}
             for uav, hist in self._history.items():
                 older = [p for p in hist if p.time_s <= not_after_s]
-                if older:  # none yet (the first step): no plan, rather than a too-new one
+                if older:
                     out[uav] = older[-1]
+                elif hist and hist[0].time_s > not_after_s + ahead_s:
+                    out[uav] = hist[0]
             return out
 
     def alive(self) -> set[int]:

@@ -83,6 +83,26 @@ def test_a_step_plans_with_the_previous_steps_plans_even_if_newer_ones_arrived(r
         b.close()
 
 
+def test_a_neighbour_far_ahead_in_time_is_kept_but_one_step_ahead_is_not(router):
+    # After a partition between hosts, one side's simulated clock is far ahead: its plans are
+    # all newer than our step, and it must still be avoided (its oldest plan); a lockstep
+    # neighbour one step ahead must not be used (determinism).
+    a = SwarmBus("t5", 0, connect=[router])
+    b = SwarmBus("t5", 1, connect=[router])
+    try:
+        assert a.wait_for_plans(0.0, 5.0, ready=lambda p, live: live == {1})
+        time.sleep(0.3)
+        b.publish(plan(1, 11.0))
+        b.publish(plan(1, 12.0))
+        assert a.wait_for_plans(12.0, 5.0)
+        assert a.neighbours(not_after_s=10.5, ahead_s=1.5) == {}  # 0.5 s ahead: lockstep
+        assert a.neighbours(not_after_s=5.0, ahead_s=1.5)[1].time_s == 11.0  # far ahead
+        assert a.neighbours(not_after_s=5.0) == {}  # without ahead_s: as before
+    finally:
+        a.close()
+        b.close()
+
+
 def test_a_signal_ends_a_wait_for_a_silent_neighbour_at_once(router):
     # A companion stopping on SIGTERM while it waits out a live but silent neighbour: the
     # handler only calls interrupt(); the 30 s wait must end then, not when it times out.

@@ -12,92 +12,30 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from gcs.launcher import Launcher, Ports
+from tests.sitl.netns import PLAN, ROOT, host_run, make_hosts
 
-ROOT = Path(__file__).parents[2]
 SHORT = str(ROOT / "scenarios" / "short.toml")
 WALL_CLOCK_KEYS = {"wall_time_s", "real_time_factor", "dmpc_step_ms"}
 """As in test_swarm_run: summary keys measured on the wall clock, not on the flight."""
 
 pytestmark = pytest.mark.sitl
 
-PLAN = """\
-[[host]]
-name = "a"
-address = "10.231.0.1"
-aircraft = [0, 1]
-recorder = true
-
-[[host]]
-name = "b"
-address = "10.231.0.2"
-aircraft = [2]
-"""
-
-
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
-
-
-def _cannot(reason: str) -> None:
-    """Skip here; on CI (``CI`` set) fail instead: this test must run there."""
-    if os.environ.get("CI"):
-        pytest.fail(f"{reason}; CI must run the two-host test (root, iproute2)")
-    pytest.skip(reason)
-
 
 @pytest.fixture
 def two_hosts():
-    """Namespaces ``<tag>a`` and ``<tag>b``, one veth pair between them, loopback up in each."""
-    if shutil.which("ip") is None:
-        _cannot("no `ip` command (Debian package iproute2; .ci/run installs it)")
-    if os.geteuid() != 0:
-        _cannot("network namespaces need root (ip netns add)")
-    tag = f"asw{os.getpid() % 100000}"
-    ns = (f"{tag}a", f"{tag}b")
-    try:
-        _ip("netns", "add", ns[0])
-    except subprocess.CalledProcessError as exc:
-        _cannot(f"ip netns add failed here: {exc.stderr.decode().strip()}")
-    try:
-        _ip("netns", "add", ns[1])
-        _ip("link", "add", f"{tag}va", "type", "veth", "peer", "name", f"{tag}vb")
-        for k, (name, addr) in enumerate(zip(ns, ("10.231.0.1/24", "10.231.0.2/24"),
-                                             strict=True)):
-            dev = f"{tag}v{'ab'[k]}"
-            _ip("link", "set", dev, "netns", name)
-            _ip("-n", name, "addr", "add", addr, "dev", dev)
-            _ip("-n", name, "link", "set", dev, "up")
-            _ip("-n", name, "link", "set", "lo", "up")
-        yield ns
-    finally:
-        for name in ns:  # the veth pair goes with its namespaces
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=10)
-
-
-def _host_run(ns: str, host: str, plan: Path, out: Path) -> subprocess.Popen[bytes]:
-    out.mkdir(parents=True)
-    log = open(out / "launcher.log", "wb")  # noqa: SIM115 - closed with the test's tmp dir
-    return subprocess.Popen(
-        ["ip", "netns", "exec", ns, sys.executable, "-m", "autopilot.cli", "run", SHORT,
-         "--hosts", str(plan), "--host", host, "--out", str(out), "--port-offset", "800"],
-        stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    yield from make_hosts()
 
 
 def test_a_swarm_split_over_two_hosts_flies_as_on_one(two_hosts, tmp_path):
     plan = tmp_path / "hosts.toml"
     plan.write_text(PLAN)
-    runs = {h: _host_run(ns, h, plan, tmp_path / h) for h, ns in zip("ab", two_hosts,
-                                                                      strict=True)}
+    runs = {h: host_run(ns, h, plan, tmp_path / h, SHORT, 800)
+            for h, ns in zip("ab", two_hosts, strict=True)}
     try:
         for h, p in runs.items():
             assert p.wait(300) == 0, (tmp_path / h / "launcher.log").read_text()[-3000:]
