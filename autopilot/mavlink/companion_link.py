@@ -3,6 +3,10 @@
 The companion is MAV_TYPE_ONBOARD_CONTROLLER, compid 191 (QGroundControl ignores it as a vehicle).
 It asks for LOCAL_POSITION_NED at its outer rate, and answers each with an acceleration setpoint
 (SET_POSITION_TARGET_LOCAL_NED) stamped with the state's time_boot_ms: the autopilot's lockstep key.
+It turns off the other default streams on its link (MAV_CMD_SET_MESSAGE_INTERVAL, -1), as a
+MAVSDK companion sets the rates it needs: it reads only states, heartbeats, acks and
+STATUSTEXT, and decoding about 40 unread messages per outer step cost it about a quarter of
+its CPU (docs/mavlink.md).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from autopilot.mavlink.codec import MavlinkCodec
+from autopilot.mavlink.server import DEFAULT_RATES_HZ
 from autopilot.msg.state import LocalState
 
 COMPANION_COMPID = 191
@@ -20,6 +25,8 @@ AUTOPILOT_COMPID = 1
 # Use x, y ignored; z position used (altitude hold); velocities ignored; afx, afy used; afz, yaw
 # and yaw rate ignored.
 ACCEL_XY_ALT_MASK = 1 | 2 | 8 | 16 | 32 | 256 | 1024 | 2048  # = 3387
+READ_STREAMS = (mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+"""The default streams the companion reads; it turns the others off on its link."""
 
 
 @dataclass
@@ -65,10 +72,16 @@ class CompanionLink:
                                         mavlink2.MAV_STATE_ACTIVE))
 
     def request_state_interval(self, interval_us: int) -> None:
+        """LOCAL_POSITION_NED every ``interval_us``, and every other default stream off."""
         mav = self.codec.mav
         self._send(mav.command_long_encode(
             self.sysid, AUTOPILOT_COMPID, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
             mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us, 0, 0, 0, 0, 0))
+        for mid in DEFAULT_RATES_HZ:
+            if mid not in READ_STREAMS:
+                self._send(mav.command_long_encode(
+                    self.sysid, AUTOPILOT_COMPID, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                    mid, -1, 0, 0, 0, 0, 0))
 
     def send_accel(self, time_us: int, accel_ne_m_s2: tuple[float, float],
                    altitude_m: float) -> None:
@@ -98,7 +111,9 @@ class CompanionLink:
                     out.append(LocalState(int(m.time_boot_ms) * 1000, (m.x, m.y, m.z),
                                           (m.vx, m.vy, m.vz)))
                 elif kind == "COMMAND_ACK" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-                    self.interval_acked = m.result == mavlink2.MAV_RESULT_ACCEPTED
+                    # The first ack answers the state interval (sent first); a later refusal
+                    # of a stream to turn off must not make it ask again.
+                    self.interval_acked |= m.result == mavlink2.MAV_RESULT_ACCEPTED
                     self.stats.acks += 1
                 elif kind == "HEARTBEAT" and m.get_srcComponent() == AUTOPILOT_COMPID:
                     # The mode tells the companion when its aircraft was taken off the plan
