@@ -14,6 +14,7 @@ counted and dropped, never raised into the caller.
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import os
@@ -93,6 +94,37 @@ def _json_list(items: Sequence[str]) -> str:
     return "[" + ",".join(f'"{s}"' for s in items) + "]"
 
 
+HISTORY = 4
+"""Plans kept per neighbour for ``SwarmBus.neighbours(not_after_s=...)``."""
+
+
+def _declare_plan_publisher(session: Any, key: str) -> Any:
+    """The one way a plan is published (SwarmBus and the latency benchmark both use it).
+
+    Zenoh's defaults, batching included, on purpose: ``express=True`` (each message sent alone,
+    never batched) was measured worse for plans (docs/zenoh.md "Plan publication"). In lockstep
+    every companion publishes at once; batched, the router delivers that burst to each
+    companion in a few reads, express in one read and one callback per plan: 2-3x the CPU
+    per plan received, a slower gather of the step's plans, and plans dropped when an express
+    message per batch slot fills Zenoh's queue (congestion control ``drop``).
+    """
+    return session.declare_publisher(key)
+
+
+class PlanPublisher:
+    """Put plan payloads on one aircraft's plan key exactly as :class:`SwarmBus` does, on a
+    session of one's own (the latency benchmark's simulated aircraft)."""
+
+    def __init__(self, session_owner: KeySubscriber, swarm: str, uav_id: int | str) -> None:
+        self._pub = _declare_plan_publisher(session_owner.session, plan_key(swarm, uav_id))
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
 @dataclass
 class BusStats:
     received: int = 0
@@ -116,7 +148,7 @@ class SwarmBus:
         self.uav_id = uav_id
         self.stats = BusStats()
         self._on_plan_hook = on_plan
-        """Called on Zenoh's thread with every decoded neighbour plan (latency benchmark)."""
+        """Called on Zenoh's thread with every decoded neighbour plan."""
         self._lock = threading.Lock()
         self._interrupted = False
         self._cond = threading.Condition(self._lock)
@@ -129,7 +161,7 @@ class SwarmBus:
         """Peers whose link the fault layer cut: their plans and token are not seen."""
         self._commands: list[tuple[str, bytes]] = []
         self.session = zenoh.open(make_config(mode, connect, listen, config_file))
-        self._pub = self.session.declare_publisher(plan_key(swarm, uav_id))
+        self._pub = _declare_plan_publisher(self.session, plan_key(swarm, uav_id))
         self._status_pub = self.session.declare_publisher(status_key(swarm, uav_id))
         self._sub = self.session.declare_subscriber(plan_key(swarm, "*"), self._on_plan)
         self._cmd_sub = self.session.declare_subscriber(cmd_key(swarm, "**"), self._on_cmd)
@@ -145,30 +177,41 @@ class SwarmBus:
 
     # -- callbacks, on Zenoh's threads ------------------------------------------------------
     def _on_plan(self, sample: Any) -> None:
+        # Runs N - 1 times per outer step on Zenoh's thread, holding the GIL the companion's
+        # planner wants: one lock, no allocation or sort in the usual in-order case.
         try:
-            plan = wire.decode(NeighbourPlan, bytes(sample.payload.to_bytes()))
+            plan = wire.decode(NeighbourPlan, sample.payload.to_bytes())
         except wire.WireError as exc:
             with self._lock:
                 self.stats.bad_payloads += 1
                 self.stats.last_error = str(exc)
             log.warning("dropped a plan on %s: %s", sample.key_expr, exc)
             return
+        uav, t = plan.uav_id, plan.time_s
+        mine = uav == self.uav_id
         with self._cond:
-            if plan.uav_id in self._cut:
+            if uav in self._cut:
                 self.stats.cut_dropped += 1
                 return
-            self.stats.received += 1
-            self.stats.by_uav[plan.uav_id] = self.stats.by_uav.get(plan.uav_id, 0) + 1
-            if plan.uav_id != self.uav_id:
-                old = self._plans.get(plan.uav_id)
-                if old is None or plan.time_s >= old.time_s:
-                    self._plans[plan.uav_id] = plan
-                hist = self._history.setdefault(plan.uav_id, [])
-                hist.append(plan)
-                hist.sort(key=lambda p: p.time_s)
-                del hist[:-4]
-            self._cond.notify_all()
-        if self._on_plan_hook is not None and plan.uav_id != self.uav_id:
+            stats = self.stats
+            stats.received += 1
+            stats.by_uav[uav] = stats.by_uav.get(uav, 0) + 1
+            if not mine:
+                old = self._plans.get(uav)
+                if old is None or t >= old.time_s:
+                    self._plans[uav] = plan
+                hist = self._history.get(uav)
+                if hist is None:
+                    self._history[uav] = [plan]
+                else:
+                    if t >= hist[-1].time_s:  # in order, as a neighbour publishes them
+                        hist.append(plan)
+                    else:  # after every plan of the same time, as a stable sort puts it
+                        bisect.insort_right(hist, plan, key=_time_of)
+                    if len(hist) > HISTORY:
+                        del hist[0]
+                self._cond.notify_all()
+        if self._on_plan_hook is not None and not mine:
             self._on_plan_hook(plan)
 
     def _on_cmd(self, sample: Any) -> None:
@@ -289,6 +332,10 @@ class SwarmBus:
         self.session.close()
 
 
+def _time_of(plan: NeighbourPlan) -> float:
+    return plan.time_s
+
+
 def publish_command(session_cfg: Any, swarm: str, topic: str, payload: bytes) -> None:
     """Open a short session and publish one ground command (used by ``aeroswarm gcs``)."""
     s = zenoh.open(session_cfg)
@@ -335,11 +382,6 @@ class KeySubscriber:
             on_sample(str(sample.key_expr), bytes(sample.payload.to_bytes()))
 
         self._subs = [self.session.declare_subscriber(k, cb) for k in key_exprs]
-
-    def put(self, key: str, payload: bytes) -> None:
-        """Publish on this subscriber's session (one session per simulated aircraft in the
-        latency benchmark, as a companion has)."""
-        self.session.put(key, payload)
 
     def close(self) -> None:
         for s in self._subs:

@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import zenoh
 
+from autopilot.msg import wire
 from autopilot.msg.dmpc import NeighbourPlan
-from autopilot.swarm_bus import SwarmBus, make_config, plan_key, publish_link_cut
+from autopilot.swarm_bus import (
+    KeySubscriber,
+    PlanPublisher,
+    SwarmBus,
+    make_config,
+    plan_key,
+    publish_link_cut,
+)
 
 
 def plan(uav: int, t: float) -> NeighbourPlan:
@@ -135,3 +144,50 @@ def test_a_link_cut_hides_the_pair_from_each_other_until_restored(router):
     finally:
         for b in (*buses, plain):
             b.close()
+
+
+def test_plans_out_of_order_keep_the_newest_few_by_time_later_arrival_winning_ties(router):
+    # A neighbour's plans arrive in its publishing order, which a restarted or lagging sender
+    # may not keep in time; the history stays sorted by time_s (ties: the later arrival after)
+    # and keeps the newest HISTORY, whatever the order.
+    a = SwarmBus("t7", 0, connect=[router])
+    b = SwarmBus("t7", 1, connect=[router])
+    try:
+        assert a.wait_for_plans(0.0, 5.0, ready=lambda p, live: live == {1})
+        time.sleep(0.3)  # b's subscriptions reach the router too
+        tie = dataclasses.replace(plan(1, 6.0), radius_m=2.5)
+        sent = [plan(1, t) for t in (3.0, 1.0, 2.0, 5.0, 4.0, 0.5, 6.0)] + [tie]
+        for p in sent:
+            b.publish(p)
+        deadline = time.monotonic() + 5
+        while a.stats.by_uav.get(1, 0) < len(sent) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert a.stats.by_uav[1] == len(sent)
+        assert a.neighbours()[1] == tie
+        assert a.neighbours(not_after_s=6.0)[1] == tie
+        assert a.neighbours(not_after_s=5.5)[1] == plan(1, 5.0)
+        assert a.neighbours(not_after_s=4.5)[1] == plan(1, 4.0)
+        # the newest four are 4, 5, 6, 6: 3 and older are gone
+        assert a.neighbours(not_after_s=3.9) == {}
+    finally:
+        a.close()
+        b.close()
+
+
+def test_a_plan_publisher_publishes_as_a_swarm_bus_does(router):
+    # The latency benchmark's aircraft (KeySubscriber + PlanPublisher) reach a real SwarmBus.
+    a = SwarmBus("t8", 0, connect=[router])
+    got: list[str] = []
+    sub = KeySubscriber([plan_key("t8", "*")], lambda k, p: got.append(k), connect=[router])
+    pub = PlanPublisher(sub, "t8", 3)
+    try:
+        time.sleep(0.5)
+        pub.put(wire.encode(plan(3, 1.0)))
+        deadline = time.monotonic() + 5
+        while 3 not in a.neighbours() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert a.neighbours() == {3: plan(3, 1.0)} and got == [plan_key("t8", 3)]
+    finally:
+        pub.close()
+        sub.close()
+        a.close()
