@@ -1,13 +1,14 @@
 """Links: Zenoh position latency through a router, and MAVLink setpoint-to-actuator latency.
 
-Zenoh: N aircraft (one Zenoh client session each, through the adapter's KeySubscriber, in
-``WORKERS`` processes so N processes do not swamp two cores) each publish a NeighbourPlan (its
-wire form) once per outer step (1/tau; tau = DMPC_TAU = 1 s, so real time) through one ``aeroswarm
-router`` process on loopback, and each receives every other's; latency is from just before
-``put`` to the receiver's callback (bench/links_zenoh_worker.py). Also at ten times the outer-loop
-rate (a swarm run at 10x real time) up to 50 aircraft: at 100, the 99,000 Python callbacks a second
-in two harness processes are the limit, not Zenoh. The cost of decoding one plan
-(``wire.decode``), which every companion pays N - 1 times per outer step, is measured beside.
+Zenoh: N aircraft (one Zenoh client session each, in ``WORKERS`` processes so N processes do not
+swamp two cores) each publish a NeighbourPlan (its wire form, through the adapter's PlanPublisher:
+SwarmBus's own publisher declaration) once per outer step (1/tau; tau = DMPC_TAU = 1 s, so real
+time) through one ``aeroswarm router`` process on loopback, and each receives every other's;
+latency is from just before ``put`` to the receiver's callback (bench/links_zenoh_worker.py). Also
+at ten times the outer-loop rate (a swarm run at 10x real time) up to 50 aircraft: at 100, the
+99,000 Python callbacks a second in two harness processes are the limit, not Zenoh. The cost of
+decoding one plan (``wire.decode``), which every companion pays N - 1 times per outer step, is
+measured beside.
 
 MAVLink: one world (sim.world, one airframe) in this process, one ``aeroswarm autopilot`` process
 in GUIDED, and a companion process (bench/links_companion.py, a real CompanionLink) that answers
@@ -182,6 +183,119 @@ def decode_us(repeats: int = 2000) -> float:
     return float(np.median(per))
 
 
+class _Payload:
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Sample:
+    """What SwarmBus._on_plan reads of a Zenoh sample (its payload and key)."""
+
+    __slots__ = ("key_expr", "payload")
+
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr = key
+        self.payload = _Payload(data)
+
+
+def on_plan_us(n: int = 100, steps: int = 300, port: int = 7447 + PORT_OFFSET + 20) -> float:
+    """CPU microseconds of one ``SwarmBus._on_plan`` (decode, lock, history), called directly.
+
+    ``steps`` outer steps of n - 1 neighbours' plans, each step's in the same order; the bus
+    (aircraft 0) is a peer session listening on loopback ``port``, connected to nothing.
+    """
+    from autopilot.msg import wire
+    from autopilot.msg.dmpc import NeighbourPlan
+    from autopilot.swarm_bus import SwarmBus, plan_key
+
+    bus = SwarmBus("onplan", 0, mode="peer", connect=(), listen=(f"tcp/127.0.0.1:{port}",))
+    try:
+        samples = [_Sample(plan_key("onplan", i), wire.encode(NeighbourPlan(
+            i, float(k), (i * 100.0, 0.0), (30.0, 0.0), (i * 100.0 + 600.0, 0.0), k + 19.0,
+            (30.0, 0.0), 12.0, 1.6))) for k in range(1, steps + 1) for i in range(1, n)]
+        on_plan = bus._on_plan
+        t = time.process_time()
+        for s in samples:
+            on_plan(s)
+        cpu = time.process_time() - t
+    finally:
+        bus.close()
+    return cpu / len(samples) * 1e6
+
+
+def receive_cpu(n: int, rate_hz: float, duration_s: float, port: int) -> dict[str, Any]:
+    """CPU per plan a SwarmBus (aircraft 0, in this process) spends receiving n - 1 neighbours'.
+
+    The neighbours (one process, bench/links_zenoh_worker.py ``--burst``) publish each step's
+    plans together through a router, as in lockstep, ``rate_hz`` steps a second; a thread here
+    waits for each step's plans (all n - 1 of them) and takes the neighbours as the companion does
+    (``wait_for_plans``, ``neighbours(not_after_s)``). The process CPU time (every thread, Zenoh's
+    included) over the steps after the first second, per plan received; and the lockstep's
+    gather time: from the step's publication to the last of its n - 1 plans in (p50/p99 ms).
+    """
+    import threading
+
+    from autopilot.swarm_bus import SwarmBus
+
+    router_ep = f"tcp/127.0.0.1:{port}"
+    steps = int(duration_s * rate_hz)
+    router = subprocess.Popen(_cli("--log-level", "WARNING", "router", "--listen", router_ep))
+    pubs = None
+    try:
+        _wait_listening(port, router)
+        bus = SwarmBus("recv", 0, connect=[router_ep])
+        start = time.monotonic() + 3.0 + 0.03 * n
+        pubs = subprocess.Popen([sys.executable, str(HERE / "links_zenoh_worker.py"), "--burst",
+                                 router_ep, "recv", str(n), str(rate_hz), str(start),
+                                 str(steps)])
+        skip = max(1, int(rate_hz))  # the first second's steps: routes settling
+        marks: dict[int, tuple[float, int]] = {}
+        others = range(1, n)
+        gather: list[float] = []
+        timeouts = 0
+
+        def companion() -> None:
+            nonlocal timeouts
+            for k in range(1, steps + 1):
+                if k == skip + 1:  # every step from here is counted (its plans arrive later)
+                    marks[0] = (time.process_time(), bus.stats.received)
+                # The companion's kind of predicate (the publishers hold no liveliness
+                # token); the first step waits out the publishers' start.
+                def ready(p: dict[int, Any], live: set[int], k: int = k) -> bool:
+                    return all(u in p and p[u].time_s >= k for u in others)
+
+                if not bus.wait_for_plans(float(k), 5.0 if k > 1 else 60.0, ready):
+                    timeouts += 1
+                elif k > skip:
+                    gather.append(time.monotonic() - (start + k / rate_hz))
+                bus.neighbours(not_after_s=k + 1 - 1e-6)
+            marks[1] = (time.process_time(), bus.stats.received)
+
+        th = threading.Thread(target=companion)
+        try:
+            th.start()
+            th.join(duration_s + 120)
+        finally:
+            bus.close()
+        pubs.wait(30)
+    finally:
+        if pubs is not None and pubs.poll() is None:
+            pubs.kill()
+            pubs.wait()
+        router.terminate()
+        router.wait(10)
+    (c0, r0), (c1, r1) = marks[0], marks[1]
+    return {"aircraft": n, "rate_hz": rate_hz, "plans": r1 - r0, "timeouts": timeouts,
+            "cpu_us_per_plan": (c1 - c0) / max(1, r1 - r0) * 1e6,
+            "cpu_ms_per_step": (c1 - c0) / max(1, steps - skip) * 1e3,
+            "gather": _pct(np.asarray(gather))}
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     dur = 10.0 if quick else 30.0
     zen = []
@@ -244,5 +358,37 @@ def markdown(res: dict[str, Any], prev: dict[str, Any] | None) -> str:
     return "\n".join(lines)
 
 
+def main(argv: list[str]) -> int:
+    """``bench_links.py [--quick]``: the whole suite, as bench/run.py runs it; ``--zenoh-only``
+    runs just the Zenoh latency at chosen sizes (A/B runs of the Zenoh adapter)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--quick", action="store_true", help="shorter runs (a smoke test)")
+    ap.add_argument("--zenoh-only", action="store_true", help="only the Zenoh latency")
+    ap.add_argument("--receive", action="store_true",
+                    help="only the CPU a SwarmBus spends per plan received (--sizes, --rate-hz, "
+                    "--duration, --port), and _on_plan's alone")
+    ap.add_argument("--sizes", default="10,50,100", help="aircraft counts (--zenoh-only)")
+    ap.add_argument("--rate-hz", type=float, default=1.0, help="publish rate (--zenoh-only)")
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds per size")
+    ap.add_argument("--port", type=int, default=7447 + PORT_OFFSET,
+                    help="first router port; one per size (--zenoh-only)")
+    args = ap.parse_args(argv)
+    if args.receive:
+        res: dict[str, Any] = {"on_plan_us": on_plan_us(port=args.port + 50), "receive": [
+            receive_cpu(int(s), args.rate_hz, args.duration, args.port + k)
+            for k, s in enumerate(args.sizes.split(","))]}
+        print(json.dumps(res, indent=1))
+        return 0
+    if not args.zenoh_only:
+        print(json.dumps(run(args.quick), indent=1))
+        return 0
+    out = [zenoh_latency(n, 1.0 / args.rate_hz, args.duration, args.port + k)
+           for k, n in enumerate(int(s) for s in args.sizes.split(","))]
+    print(json.dumps(out, indent=1))
+    return 0
+
+
 if __name__ == "__main__":
-    print(json.dumps(run("--quick" in sys.argv), indent=1))
+    sys.exit(main(sys.argv[1:]))

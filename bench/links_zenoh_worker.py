@@ -1,4 +1,7 @@
-"""One process of the Zenoh latency benchmark: ``count`` aircraft, each a real SwarmBus session.
+"""One process of the Zenoh latency benchmark: ``count`` aircraft, each its own Zenoh session.
+
+Each aircraft publishes through :class:`~autopilot.swarm_bus.PlanPublisher`, the same publisher
+declaration (and options) as ``SwarmBus.publish``, and receives through a KeySubscriber.
 
 Every aircraft publishes a real NeighbourPlan (its JSON wire form, ~220 bytes) once per
 ``period_s`` (the outer-loop rate 1/tau), phase-shifted so the swarm's N publications spread evenly
@@ -13,6 +16,12 @@ measure the GIL, not Zenoh; one companion per process decodes its own N-1 plans)
 
 ``START`` is the monotonic time of the first period (so every worker starts together); the
 latencies (seconds) go to ``OUT`` as a .npy file, the counts to ``OUT.json``.
+
+    python bench/links_zenoh_worker.py --burst ROUTER SWARM N RATE_HZ START STEPS
+
+The publishers of the receive-cost benchmark (bench_links.receive_cpu): aircraft 1..N-1 publish
+their plans for step k (``time_s`` = k) together at ``START + k / RATE_HZ``, as companions in
+lockstep do, for k = 1..STEPS.
 """
 
 from __future__ import annotations
@@ -28,12 +37,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from autopilot.msg import wire  # noqa: E402
 from autopilot.msg.dmpc import NeighbourPlan  # noqa: E402
-from autopilot.swarm_bus import KeySubscriber, plan_key  # noqa: E402
+from autopilot.swarm_bus import KeySubscriber, PlanPublisher, plan_key  # noqa: E402
 
 STAMP = b'"time_s":'
 
 
+def burst(argv: list[str]) -> int:
+    router, swarm, n = argv[0], argv[1], int(argv[2])
+    rate, start, steps = float(argv[3]), float(argv[4]), int(argv[5])
+    sessions = [KeySubscriber([], lambda k, p: None, connect=[router]) for _ in range(1, n)]
+    pubs = [PlanPublisher(s, swarm, i) for i, s in enumerate(sessions, start=1)]
+    for k in range(1, steps + 1):
+        delay = start + k / rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        for i, pub in enumerate(pubs, start=1):
+            t = float(k)
+            pub.put(wire.encode(NeighbourPlan(
+                i, t, (i * 100.0, 0.0), (30.0, 0.0), (i * 100.0 + 600.0, 0.0), t + 19.0,
+                (30.0, 0.0), 12.0, 1.6)))
+    time.sleep(1.0)
+    for pub in pubs:
+        pub.close()
+    for s in sessions:
+        s.close()
+    return 0
+
+
 def main(argv: list[str]) -> int:
+    if argv and argv[0] == "--burst":
+        return burst(argv[1:])
     router, swarm = argv[0], argv[1]
     first, count, n = int(argv[2]), int(argv[3]), int(argv[4])
     period, start, duration, out = float(argv[5]), float(argv[6]), float(argv[7]), argv[8]
@@ -55,6 +88,7 @@ def main(argv: list[str]) -> int:
     ids = range(first, first + count)
     buses = [KeySubscriber([plan_key(swarm, "*")], receiver(plan_key(swarm, i)),
                            connect=[router]) for i in ids]
+    pubs = [PlanPublisher(b, swarm, i) for b, i in zip(buses, ids, strict=True)]
     # Every worker's sessions are open before the first period (whose plans are not counted
     # while the routes settle).
     Path(out + ".ready").touch()
@@ -69,14 +103,16 @@ def main(argv: list[str]) -> int:
         delay = t - clock()
         if delay > 0:
             time.sleep(delay)
-        b = buses[i - first]
+        pub = pubs[i - first]
         now = clock()
-        b.put(plan_key(swarm, i), wire.encode(NeighbourPlan(
+        pub.put(wire.encode(NeighbourPlan(
             i, now, (i * 100.0, 0.0), (30.0, 0.0), (i * 100.0 + 600.0, 0.0), now + 19.0,
             (30.0, 0.0), 12.0, 1.6)))
         published += 1
         counted += now >= first_counted
     time.sleep(1.0)  # the last period's plans still in flight
+    for pub in pubs:
+        pub.close()
     for b in buses:
         b.close()
     np.save(out, np.asarray(lat, dtype=np.float64))
