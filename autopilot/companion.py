@@ -233,14 +233,26 @@ class Companion:
         silent aircraft must not stall the swarm at every step.
         """
         behind = self._left_behind
+        # The neighbours still to hear from, checked from the one that held the last check up:
+        # ready() runs at every plan's arrival, and scanning every neighbour each time cost
+        # O(n^2) per step (100 aircraft: ~5,000 checks). A current plan stays current, so a
+        # neighbour once done is not looked at again in this wait, unless the live set changes
+        # (a token came or went: then all are checked again).
+        pending: list[int] = []
+        last_live: list[frozenset[int]] = []
 
         def ready(plans: dict[int, NeighbourPlan], live: set[int]) -> bool:
-            for u in live:
+            if not last_live or last_live[0] != live:
+                last_live[:] = [frozenset(live)]
+                pending[:] = sorted(live, reverse=True)
+            while pending:
+                u = pending[-1]
                 p = plans.get(u)
                 if p is not None and p.time_s >= min_t:
                     behind.pop(u, None)
                 elif u not in behind or (p is not None and p.time_s > behind[u]):
                     return False
+                pending.pop()
             return True
 
         if not self.bus.wait_for_plans(min_t, float(self.params["DMPC_NBR_WAIT_S"]), ready):

@@ -76,7 +76,7 @@ def test_a_cut_link_between_hosts_is_planned_around_and_rejoined(two_hosts, tmp_
     # its own speed, host b's one airframe much faster; docs/reliability.md).
     for h in "ab":
         w = json.loads((tmp_path / h / "world.json").read_text())
-        assert w["stopped_by"] in ("goal", "max_time"), (h, w["stopped_by"])
+        assert w["stopped_by"] in ("goal", "duration"), (h, w["stopped_by"])
     assert summary["separation_violations"] == 0, summary["min_separation_m"]
     assert summary["obstacle_violations"] == 0, summary["min_obstacle_clearance_m"]
     # Both sides planned around the other as stale neighbours (waited DMPC_NBR_WAIT_S once,
