@@ -74,7 +74,8 @@ class DmpcPlanner:
         self.N = self.cfg.n
         self.mpc = TubeMPC(self.cfg)
         self.tube_extent_m = float(self.mpc.tube.eps.position_extent_m())
-        self.wcfg = WaypointConfig.from_params(v, self.tau, self.tube_extent_m)
+        self.wcfg = WaypointConfig.from_params(v, self.tau, self.tube_extent_m,
+                                               self.cfg.zacc_frac * self.mpc.a_max_tight)
         x = np.asarray(x0, dtype=float).reshape(4)
         z0 = np.array([x[0], x[2]])
         vel = np.array([x[1], x[3]])

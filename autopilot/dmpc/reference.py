@@ -129,6 +129,11 @@ PARAMS = (
           "is lost, not us) stops growing: its circle (8) keeps the radius it had at this age "
           "(V_CRUISE x this beyond a fresh one) and is avoided as a fixed region. The default, "
           "N tau, keeps its last known position inside the circle."),
+    Param("DMPC_GOAL_TURN", 1.0, "", 0.0, 10.0,
+          "Goal approach (leader or lone aircraft): while the goal lies inside the turn circle "
+          "on its side (this times the radius B and Z let layer 1 turn on), slow to V_MIN and "
+          "fly straight on until a turn reaches it (Dubins-like); 0: off (pull straight at the "
+          "goal, which orbits a goal beside the path).", float),
 )
 
 
@@ -189,6 +194,11 @@ class WaypointConfig:
     nbr_predict: bool = True
     form_brake_m_s2: float = 0.5
     stale_cap_s: float = 20.0
+    goal_turn: float = 1.0
+    z_accel_m_s2: float = 0.0
+    """The acceleration (1d)'s set Z leaves the reference (the MPC's ``DMPC_ZACC_FRAC`` of its
+    tightened input bound; the planner sets it): the goal approach's turn radius. 0: unknown,
+    estimated from the turn B and Z allow at the present step."""
 
     def __post_init__(self) -> None:
         if not self.tau_s > 0.0:
@@ -204,12 +214,13 @@ class WaypointConfig:
 
     @classmethod
     def from_params(
-        cls, values: Mapping[str, float], tau_s: float, tube_extent_m: float
+        cls, values: Mapping[str, float], tau_s: float, tube_extent_m: float,
+        z_accel_m_s2: float = 0.0,
     ) -> WaypointConfig:
         """Build from a parameter mapping (a ParamStore's items or :data:`PARAMS` defaults).
 
         ``delta_m`` is ``tube_extent_m`` (the position extent of the tube eps, from the MPC layer)
-        plus ``DMPC_DELTA_TRK``.
+        plus ``DMPC_DELTA_TRK``; ``z_accel_m_s2`` is the field of that name (MPC layer).
         """
         v = {p.name: p.default for p in PARAMS} | dict(values)
         return cls(
@@ -235,6 +246,8 @@ class WaypointConfig:
             nbr_predict=bool(int(v["DMPC_NBR_PREDICT"])),
             form_brake_m_s2=float(v["DMPC_FORM_BRAKE"]),
             stale_cap_s=float(v["DMPC_STALE_CAP_S"]),
+            goal_turn=float(v["DMPC_GOAL_TURN"]),
+            z_accel_m_s2=float(z_accel_m_s2),
         )
 
     @property
@@ -638,6 +651,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                         target = p + lstep * (1.0 + cfg.gamma / tg) + e_cap / k_
         else:
             notes.append("formation:no_leader_plan")
+    to_goal = target is None and inp.goal_ne_m is not None and _finite(inp.goal_ne_m)
     if target is None and inp.goal_ne_m is not None:
         if _finite(inp.goal_ne_m):
             target = np.asarray(inp.goal_ne_m, dtype=float).reshape(2)
@@ -741,6 +755,9 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                     d_hi)
         r_turn = max(r_turn, d_ref / max(psi_look, 1e-3))
 
+    aim = goal_approach_aim(p, theta, target, float(np.hypot(*step_prev)), psi,
+                            _lateral_room(cfg, step_prev, psi_look), cfg.d_min,
+                            cfg.goal_turn) if to_goal else None
     # --- (1e), leader only: z_form_f = z + off_f, off_f frozen at the previous direction (the
     # course of the new step differs by at most psi, so its error 2 l sin(psi/2) joins the radius).
     rows_e = _Rows()
@@ -768,6 +785,9 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     P = 2.0 * (cfg.gamma * np.eye(2) + T)
     have_target = target is not None
     g_rel = (target - p) if target is not None else zero
+    if aim is not None:  # the goal is inside our turn circle: on straight first
+        g_rel = aim - p
+        notes.append("goal:beyond_turn")
     q = -2.0 * (T @ g_rel) if have_target else zero.copy()
 
     def cost(w: Array) -> float:
@@ -941,6 +961,89 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     act = tuple(lab for lab, r in zip(rows_b.labels, Gb @ w - hb, strict=True) if r > -1e-5)
     return WaypointResult(status, p + w, qp_time[0], act, n_constraints,
                            target.copy() if target is not None else p + w, tuple(notes), n_near)
+
+
+def _lateral_room(cfg: WaypointConfig, step_prev: Array, psi_bz: float) -> float:
+    """The reference's second difference sideways, m: Z's acceleration times tau^2 when the
+    planner gave it, else the turn B and Z allow at the present step times its length."""
+    est = float(np.hypot(*step_prev)) * psi_bz if _finite(step_prev) else 0.0
+    if cfg.z_accel_m_s2 > 0.0:
+        return min(cfg.z_accel_m_s2 * cfg.tau_s ** 2, est) if est > 0.0 else \
+            cfg.z_accel_m_s2 * cfg.tau_s ** 2
+    return est
+
+
+def goal_approach_aim(p: Array, theta: float, goal: Array | None, step_m: float,
+                      psi_b: float, lat_m: float, d_min: float, margin: float) -> Array | None:
+    """Where to aim instead of the goal while a turn towards it cannot reach it, or None.
+
+    Pulled straight at the goal with a bounded turn per step, a goal beside the path, inside
+    the turn circle on its side, is never reached: the path orbits it (measured: the chaos
+    leader after its detour round a dead aircraft's region). The turn radius at step length
+    ``d`` is ``R(d) = max(d / psi_b, d^2 / a)``: B's turn ``psi_b`` per step, or the lateral
+    second difference ``a`` = ``lat_m`` that Z allows (its acceleration times tau^2).
+    Dubins-like, with the circle's centre ``margin R`` to the goal's side of ``p``:
+
+    - goal outside the circle at the present speed: None (aim at the goal, as (2));
+    - else outside the circle at ``d_min``: aim at the goal (abeam on its side if it is
+      behind), but ``d_min`` away (the cost's optimum ``T / (T + gamma)`` of it is about
+      ``d_min``): slow down, which tightens the turn;
+    - else straight ahead, ``d_min`` away: on, slowly, until the goal is outside that circle;
+    - a goal straight behind: abeam on the right (the pull straight back is symmetric and,
+      projected on B, leaves the course as it is).
+
+    Parameters
+    ----------
+    p : Array
+        Present point ``z~(t+N-1)`` (north, east), m.
+    theta : float
+        Present course (direction of B), rad from north.
+    goal : Array or None
+        The goal, m; None gives None.
+    step_m : float
+        Present step length ``|z~(t+N-1) - z~(t+N-2)|``, m.
+    psi_b : float
+        Turn per step B allows, rad.
+    lat_m : float
+        Second difference (1d)'s Z allows the reference, m (its acceleration times tau^2).
+    d_min : float
+        Shortest step of B, m.
+    margin : float
+        Factor on the turn radius; <= 0 gives None (off).
+
+    Returns
+    -------
+    Array or None
+        The point to aim at, or None to aim at the goal itself.
+    """
+    if goal is None or not margin > 0.0 or not _finite(p, goal, theta, step_m, psi_b, lat_m):
+        return None
+    p = np.asarray(p, dtype=float).reshape(2)
+    rel = np.asarray(goal, dtype=float).reshape(2) - p
+    dist = float(np.hypot(*rel))
+    if dist <= d_min:
+        return None
+    ahead = geo.unit(theta)
+    cross = float(ahead[0] * rel[1] - ahead[1] * rel[0])  # > 0: the goal is on our right
+    side = math.copysign(0.5 * math.pi, cross)
+    if float(ahead @ rel) < 0.0 and abs(cross) < 1e-3 * dist:
+        return p + dist * geo.unit(theta + side)  # straight behind: the pull back is symmetric
+    lat = max(lat_m, 1e-6)
+
+    def inside(d: float) -> bool:
+        r = margin * max(d / max(psi_b, 1e-6), d * d / lat)
+        return float(np.hypot(*(rel - r * geo.unit(theta + side)))) < r
+
+    if not inside(max(step_m, d_min)):
+        return None
+    k = 1.0 + 1e-3  # a hair over d_min, so that B's d_min row does not bind on the optimum
+    gamma_t = 1.2  # (T + gamma) / T at the defaults; only sets how close the optimum lands
+    if not inside(d_min):
+        # Slowly towards it; a goal behind us is turned to on its side (straight behind,
+        # the right), since the pull straight back is symmetric and leaves the course as it is.
+        to = rel / dist if float(ahead @ rel) > 0.0 else geo.unit(theta + side)
+        return p + gamma_t * k * d_min * to
+    return p + gamma_t * k * d_min * ahead
 
 
 def _turn_margins(n: Array, lo: Array, hi: Array, r_turn: float) -> Array:
