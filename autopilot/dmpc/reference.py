@@ -129,6 +129,17 @@ PARAMS = (
           "is lost, not us) stops growing: its circle (8) keeps the radius it had at this age "
           "(V_CRUISE x this beyond a fresh one) and is avoided as a fixed region. The default, "
           "N tau, keeps its last known position inside the circle."),
+    Param("DMPC_LEAD_WAIT_M", 0.0, "m", 0.0, 1e5,
+          "Formation leader waits for a straggler: while a follower's current plan ends more "
+          "than this behind its slot, the leader's top reference speed falls linearly from "
+          "V_LEAD (at this error) to V_MIN (at twice it), by at most DMPC_WAIT_DEC; "
+          "not for a lost (stale) follower, nor near an obstacle (edge within "
+          "DMPC_LOOK_S at V_MIN of the leader's or a follower's point). 0: off (the paper's "
+          "leader, which never waits).", float),
+    Param("DMPC_WAIT_DEC", 0.25, "m/s^2", 0.01, 20.0,
+          "Largest deceleration of a waiting leader's reference (DMPC_LEAD_WAIT_M): the "
+          "followers in formation must brake as much, and an airframe at idle brakes at only "
+          "about g / (L/D), ~0.6 m/s^2 here.", float),
     Param("DMPC_GOAL_TURN", 1.0, "", 0.0, 10.0,
           "Goal approach (leader or lone aircraft): while the goal lies inside the turn circle "
           "on its side (this times the radius B and Z let layer 1 turn on), slow to V_MIN and "
@@ -195,6 +206,8 @@ class WaypointConfig:
     form_brake_m_s2: float = 0.5
     stale_cap_s: float = 20.0
     goal_turn: float = 1.0
+    lead_wait_m: float = 0.0
+    lead_wait_dec_m_s2: float = 0.25
     z_accel_m_s2: float = 0.0
     """The acceleration (1d)'s set Z leaves the reference (the MPC's ``DMPC_ZACC_FRAC`` of its
     tightened input bound; the planner sets it): the goal approach's turn radius. 0: unknown,
@@ -247,6 +260,8 @@ class WaypointConfig:
             form_brake_m_s2=float(v["DMPC_FORM_BRAKE"]),
             stale_cap_s=float(v["DMPC_STALE_CAP_S"]),
             goal_turn=float(v["DMPC_GOAL_TURN"]),
+            lead_wait_m=float(v["DMPC_LEAD_WAIT_M"]),
+            lead_wait_dec_m_s2=float(v["DMPC_WAIT_DEC"]),
             z_accel_m_s2=float(z_accel_m_s2),
         )
 
@@ -678,6 +693,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     d_hi = cfg.d_max
     if is_leader and formation is not None:
         d_hi = max(min(cfg.v_lead_m_s, cfg.v_max_m_s) * cfg.tau_s, cfg.d_min * 1.001)
+        d_hi = leader_wait_step(cfg, p, theta, inp.point_time_s, formation, neighbours, d_hi,
+                                step_prev, obstacles)
     HB, hB = geo.performance_region(zero, theta, cfg.d_min, d_hi, psi, cfg.chords)
     rows_b = _Rows(list(HB), list(hB), geo.region_labels(cfg.chords))
 
@@ -961,6 +978,86 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     act = tuple(lab for lab, r in zip(rows_b.labels, Gb @ w - hb, strict=True) if r > -1e-5)
     return WaypointResult(status, p + w, qp_time[0], act, n_constraints,
                            target.copy() if target is not None else p + w, tuple(notes), n_near)
+
+
+def leader_wait_step(cfg: WaypointConfig, p: Array, theta: float, point_time_s: float,
+                     formation: Formation, neighbours: Sequence[NeighbourPlan], d_hi: float,
+                     step_prev: Array | None = None, obstacles: Sequence[Obstacle] = ()
+                     ) -> float:
+    """The formation leader's top step length, lowered while a follower is behind its slot.
+
+    The leader plans at ``V_LEAD`` so that followers can catch up at ``V_CRUISE - V_LEAD``
+    (11 m/s by default): a follower a failsafe or a restart took a kilometre out needs minutes,
+    more than a mission may have left. With ``DMPC_LEAD_WAIT_M`` = W > 0, the largest error
+    ``e`` of a follower's current plan (its newest point against its slot about our previous
+    point ``p``, both for the same time) lowers the top step linearly from ``d_hi`` at
+    ``e = W`` to ``d_min`` at ``e = 2 W``. Not counted: a follower whose plan is older than
+    1.5 tau (lost: the leader never waits for an aircraft it cannot hear) and one ahead of its
+    slot along our course (waiting would leave it further out). No wait while an obstacle's
+    edge is within ``DMPC_LOOK_S`` at ``V_MIN`` (440 m) of ``p`` or of a current follower's
+    newest point: near an obstacle a slow leader put itself 44 m and a follower 47 m into it
+    in SITL (the airframe at ``V_MIN`` brakes and turns less than the MPC's model assumes).
+    The top step falls by at most ``DMPC_WAIT_DEC`` tau^2 per step below ``|step_prev|``:
+    the followers in formation must brake as much, and the airframe at idle brakes at only
+    about g / (L/D) (measured in SITL at 0.5 m/s^2: a follower in its slot overran its
+    reference and came within 2.7 m of the slowing leader).
+
+    Parameters
+    ----------
+    cfg : WaypointConfig
+    p : Array
+        The leader's previous point ``z~(t+N-1)``, m.
+    theta : float
+        Its course (direction of B), rad: the frame of the slots.
+    point_time_s : float
+        Time of the new point ``z~(t+N)``, s.
+    formation : Formation
+    neighbours : Sequence[NeighbourPlan]
+    d_hi : float
+        Top step without waiting, m.
+    step_prev : Array, optional
+        The leader's previous step ``z~(t+N-1) - z~(t+N-2)``, m (None: no rate limit).
+    obstacles : Sequence[Obstacle]
+        The (finite) obstacles, predicted to ``point_time_s``.
+
+    Returns
+    -------
+    float
+        Top step, in ``[min(d_hi, 1.001 d_min), d_hi]``, m.
+    """
+    w = cfg.lead_wait_m
+    if not (w > 0.0 and _finite(p, theta, point_time_s)):
+        return d_hi
+    p = np.asarray(p, dtype=float).reshape(2)
+    ahead = geo.unit(theta)
+    worst = 0.0
+    points = [p]
+    for nb in neighbours:
+        sl = formation.slot(nb.uav_id)
+        if sl is None or nb.uav_id == formation.leader_id or not _finite(
+                nb.planned_point_ne_m, nb.point_time_s, sl.l_m, sl.alpha_deg):
+            continue
+        if point_time_s - cfg.tau_s - nb.point_time_s > 0.5 * cfg.tau_s:
+            continue  # stale: lost, not waited for
+        z = np.asarray(nb.planned_point_ne_m, dtype=float)
+        points.append(z)
+        gap = formation_point(p, sl.l_m, sl.alpha_deg, formation.frame, theta) - z
+        if float(gap @ ahead) <= 0.0:
+            continue  # ahead of its slot
+        worst = max(worst, float(np.hypot(*gap)))
+    near = cfg.look_s * cfg.v_min_m_s
+    for ob in obstacles:
+        c = obstacle_centre(ob, point_time_s)
+        if _finite(c, ob.radius_m) and any(
+                float(np.hypot(*(c - z))) - ob.radius_m < near for z in points):
+            return d_hi
+    frac = min(max(worst / w - 1.0, 0.0), 1.0)
+    lo = min(d_hi, 1.001 * cfg.d_min)
+    top = d_hi - frac * (d_hi - lo)
+    if step_prev is not None and _finite(step_prev):
+        slowest = float(np.hypot(*step_prev)) - cfg.lead_wait_dec_m_s2 * cfg.tau_s ** 2
+        top = max(top, min(d_hi, slowest))
+    return top
 
 
 def _lateral_room(cfg: WaypointConfig, step_prev: Array, psi_bz: float) -> float:

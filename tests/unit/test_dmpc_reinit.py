@@ -5,12 +5,15 @@ while its aircraft loitered, facing away from its slot."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from autopilot.dmpc.planner import DmpcPlanner
 from autopilot.dmpc.pointmass import SwarmScenario, make_planners, simulate
-from autopilot.msg.dmpc import Formation, FormationSlot
+from autopilot.dmpc.reference import WaypointConfig, leader_wait_step
+from autopilot.msg.dmpc import Formation, FormationSlot, NeighbourPlan, Obstacle
 
 FORM = Formation(0, (FormationSlot(1, 100.0, 135.0),), "leader_course")
 LEADER = (0.0, 35.0, 0.0, 0.0)
@@ -103,3 +106,61 @@ def test_far_off_window_is_reinitialised_only_past_the_threshold() -> None:
     assert np.hypot(p.window[0][0] - far[0] - far[1], p.window[0][1] - far[2] - far[3]) < 15.0
     d = p.window[-1] - p.window[-2]
     assert math.cos(_heading(d)) > math.cos(math.pi - 0.5), d
+
+
+def test_leader_waits_for_a_far_follower_and_not_for_a_lost_one() -> None:
+    # Hand-made geometry: the leader's previous point at the origin, course north; follower 1's
+    # slot is 100 m behind on the right, (-70.7, 70.7).
+    cfg = WaypointConfig(tau_s=1.0, delta_m=10.0, lead_wait_m=100.0)
+    d_hi = 35.0
+    t_new = 20.0  # the new point's time; the follower's newest point is for t_new - tau
+
+    def plan(point: tuple[float, float], point_time_s: float = t_new - 1.0) -> NeighbourPlan:
+        return NeighbourPlan(1, point_time_s - 19.0, point, (35.0, 0.0), point, point_time_s,
+                             (35.0, 0.0), 10.0, 1.6)
+
+    def top(*nbs: NeighbourPlan) -> float:
+        return leader_wait_step(cfg, np.zeros(2), 0.0, t_new, FORM, nbs, d_hi)
+
+    assert top(plan((-70.7, 70.7))) == pytest.approx(d_hi)  # in its slot
+    assert top(plan((-170.7, 70.7))) == pytest.approx(d_hi)  # 100 m behind: not yet
+    half = 0.5 * (d_hi + 1.001 * cfg.d_min)
+    assert top(plan((-220.7, 70.7))) == pytest.approx(half, rel=1e-3)  # 150 m behind
+    assert top(plan((-570.7, 70.7))) == pytest.approx(1.001 * cfg.d_min)  # 500 m: V_MIN
+    assert top(plan((-570.7, 70.7), t_new - 5.0)) == pytest.approx(d_hi)  # lost: not waited for
+    assert top(plan((429.3, 70.7))) == pytest.approx(d_hi)  # 500 m ahead: waiting won't help
+    assert top(plan((-70.7, 70.7)), plan((-570.7, 70.7))) == pytest.approx(1.001 * cfg.d_min)
+    # Not while an obstacle's edge is within DMPC_LOOK_S at V_MIN (440 m) of our point or a
+    # follower's...
+    far_behind = [plan((-570.7, 70.7))]
+    for centre in ((700.0, 0.0), (-570.7, -650.0)):
+        obs = Obstacle(0, centre, 300.0)
+        assert leader_wait_step(cfg, np.zeros(2), 0.0, t_new, FORM, far_behind, d_hi,
+                                obstacles=[obs]) == d_hi, centre
+    obs_far = Obstacle(0, (800.0, 0.0), 300.0)
+    assert leader_wait_step(cfg, np.zeros(2), 0.0, t_new, FORM, far_behind, d_hi,
+                            obstacles=[obs_far]) == pytest.approx(1.001 * cfg.d_min)
+    # ... and slowing by at most DMPC_WAIT_DEC (0.25 m/s^2) a step.
+    assert leader_wait_step(cfg, np.zeros(2), 0.0, t_new, FORM, far_behind, d_hi,
+                            np.array([35.0, 0.0])) == pytest.approx(34.75)
+    off = WaypointConfig(tau_s=1.0, delta_m=10.0)
+    assert leader_wait_step(off, np.zeros(2), 0.0, t_new, FORM, far_behind, d_hi) == d_hi
+
+
+def test_restarted_follower_rejoins_sooner_when_the_leader_waits() -> None:
+    def rejoin(wait_m: float) -> tuple[int | None, float]:
+        scn = replace(_scenario(AWAY), steps=200, params={"DMPC_LEAD_WAIT_M": wait_m})
+        pl = make_planners(scn)
+        _restart(pl, AWAY)
+        tr = simulate(scn, pl)
+        e = tr.formation_error_m[:, 1]
+        ok = np.flatnonzero(e <= 10.0)
+        assert tr.waypoint_fallbacks[1] == 0 and tr.mpc_fallbacks[1] <= 3, tr.mpc_fallbacks
+        return (int(ok[0]) if ok.size else None), float(tr.positions_ne_m[-1, 0, 0])
+
+    alone, far_alone = rejoin(0.0)
+    waited, far_waited = rejoin(100.0)
+    # Without waiting it does not rejoin within 200 s (it closes at V_max_tight - V_LEAD);
+    # with the leader down to V_MIN it does, and the leader has flown less far.
+    assert alone is None and waited is not None and waited < 180, (alone, waited)
+    assert far_waited < far_alone - 500.0, (far_waited, far_alone)
