@@ -109,7 +109,7 @@ class MavlinkCodec:
             spec, args = hil_wire.HIL_GPS, (
                 msg.time_us, msg.fix_type, round(msg.lat_deg * 1e7), round(msg.lon_deg * 1e7),
                 round(msg.alt_m * 1000), _u16(msg.eph_m * 100), _u16(msg.epv_m * 100),
-                _u16(gs * 100), round(vn * 100), round(ve * 100), round(vd * 100),
+                _u16(gs * 100), _i16(vn * 100), _i16(ve * 100), _i16(vd * 100),
                 _u16(cog * 100), min(msg.satellites, 255), 0, 0,
             )
         elif isinstance(msg, TruthState):
@@ -119,10 +119,12 @@ class MavlinkCodec:
             spec, args = hil_wire.HIL_STATE_QUATERNION, (
                 msg.time_us, list(msg.attitude_q), r[0], r[1], r[2],
                 round(msg.lat_deg * 1e7), round(msg.lon_deg * 1e7), round(msg.alt_m * 1000),
-                round(v[0] * 100), round(v[1] * 100), round(v[2] * 100),
+                _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),
                 _u16(msg.indicated_airspeed_m_s * 100), _u16(msg.true_airspeed_m_s * 100),
-                round(a[0] / 9.80665 * 1000), round(a[1] / 9.80665 * 1000),
-                round(a[2] / 9.80665 * 1000),
+                # Saturated, not raised: an airframe flown into the ground (a dead autopilot's,
+                # on its last commands) reads tens of g for a step, beyond int16 mG.
+                _i16(a[0] / 9.80665 * 1000), _i16(a[1] / 9.80665 * 1000),
+                _i16(a[2] / 9.80665 * 1000),
             )
         elif isinstance(msg, ActuatorControls):
             controls = [0.0] * 16
@@ -344,6 +346,10 @@ def _find_magic(buf: bytearray) -> int:
 
 def _u16(v: float) -> int:
     return max(0, min(65535, round(v)))
+
+
+def _i16(v: float) -> int:
+    return max(-32768, min(32767, round(v)))
 
 
 def _clip(v: float, lo: float, hi: float) -> float:

@@ -3,6 +3,7 @@ bytes out, the same messages in, bad CRCs counted."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 
@@ -86,3 +87,16 @@ def test_a_corrupt_frame_is_counted_and_the_next_one_found(where):
     out += rx.drop_partial() if not out else []
     assert [m.time_us for m in out] == [2000]
     assert rx.stats.bad_frames >= 1
+
+
+def test_truth_beyond_int16_is_saturated_not_raised():
+    # A dead autopilot's airframe flown into the ground reads tens of g for a step: the world
+    # crashed packing its truth (struct.error, chaos run); now saturated like the other fields.
+    rng = random.Random(7)
+    truth = samples(rng)[2]
+    hard = dataclasses.replace(truth, accel_body_m_s2=(400.0, -400.0, 1e6),
+                               velocity_ned_m_s=(400.0, -400.0, 0.0))
+    codec = MavlinkCodec(1, 1)
+    m = mavlink2.MAVLink(None).decode(bytearray(codec.encode(hard)))
+    assert (m.xacc, m.yacc, m.zacc) == (32767, -32768, 32767)
+    assert (m.vx, m.vy, m.vz) == (32767, -32768, 0)
