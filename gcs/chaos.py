@@ -491,6 +491,21 @@ def fault_summary(res: RunResult, faults: tuple[FaultSpec, ...], chaos: ChaosLog
                                        if f.kind.startswith("kill_") and f.kind != "kill_router"
                                        else None)
         out.append(item)
+    # Obstacle clearance of the aircraft under control: an aircraft whose autopilot was killed
+    # is flown on by the world on its last actuator commands, and where it drifts after that is
+    # nobody's guidance (its violations are given apart, in its kill_autopilot item).
+    dead = {int(i["aircraft"]): float(i["start_s"]) for i in out
+            if i["kind"] == "kill_autopilot" and i["injected"]}
+    controlled = 0
+    uncontrolled: dict[int, int] = {}
+    for (u, _ob), (tt, dist, r_u) in series["obstacle"].items():
+        bad = np.asarray(dist, float) - float(r_u) < 0
+        late = np.asarray(tt, float) >= dead.get(int(u), math.inf)
+        controlled += int((bad & ~late).sum())
+        uncontrolled[int(u)] = uncontrolled.get(int(u), 0) + int((bad & late).sum())
+    for i in out:
+        if i["kind"] == "kill_autopilot":
+            i["obstacle_violations_after_kill"] = uncontrolled.get(int(i["aircraft"]), 0)
     injected_kills = {e["process"] for e in chaos.injected if "process" in e}
     # A crash: any exit but the injected SIGKILLs and the clean exits at the end of the run.
     crashes = [e for e in chaos.exits if e["returncode"] != 0
@@ -504,6 +519,7 @@ def fault_summary(res: RunResult, faults: tuple[FaultSpec, ...], chaos: ChaosLog
     raw = stats.get("messages", {}).get("/mavlink/raw")
     return {
         "faults": out,
+        "obstacle_violations_controlled": controlled,
         "process_exits": chaos.exits,
         "crashes": len(crashes) + len(unexpected_rc),
         "crashed": crashes + [{"process": k, "returncode": v} for k, v in unexpected_rc.items()],
