@@ -138,6 +138,22 @@ PARAMS = (
           "is lost, not us) stops growing: its circle (8) keeps the radius it had at this age "
           "(V_CRUISE x this beyond a fresh one) and is avoided as a fixed region. The default, "
           "N tau, keeps its last known position inside the circle."),
+    Param("DMPC_LEAD_WAIT_M", 0.0, "m", 0.0, 1e5,
+          "Formation leader waits for a straggler: while a follower's current plan ends more "
+          "than this behind its slot, the leader's top reference speed falls linearly from "
+          "V_LEAD (at this error) to V_MIN (at twice it), by at most DMPC_WAIT_DEC; "
+          "not for a lost (stale) follower, nor near an obstacle (edge within "
+          "DMPC_LOOK_S at V_MIN of the leader's or a follower's point). 0: off (the paper's "
+          "leader, which never waits).", float),
+    Param("DMPC_WAIT_DEC", 0.25, "m/s^2", 0.01, 20.0,
+          "Largest deceleration of a waiting leader's reference (DMPC_LEAD_WAIT_M): the "
+          "followers in formation must brake as much, and an airframe at idle brakes at only "
+          "about g / (L/D), ~0.6 m/s^2 here.", float),
+    Param("DMPC_GOAL_TURN", 1.0, "", 0.0, 10.0,
+          "Goal approach (leader or lone aircraft): while the goal lies inside the turn circle "
+          "on its side (this times the radius B and Z let layer 1 turn on), slow to V_MIN and "
+          "fly straight on until a turn reaches it (Dubins-like); 0: off (pull straight at the "
+          "goal, which orbits a goal beside the path).", float),
 )
 
 
@@ -198,6 +214,13 @@ class WaypointConfig:
     nbr_predict: bool = True
     form_brake_m_s2: float = 0.5
     stale_cap_s: float = 20.0
+    goal_turn: float = 1.0
+    lead_wait_m: float = 0.0
+    lead_wait_dec_m_s2: float = 0.25
+    z_accel_m_s2: float = 0.0
+    """The acceleration (1d)'s set Z leaves the reference (the MPC's ``DMPC_ZACC_FRAC`` of its
+    tightened input bound; the planner sets it): the goal approach's turn radius. 0: unknown,
+    estimated from the turn B and Z allow at the present step."""
 
     def __post_init__(self) -> None:
         if not self.tau_s > 0.0:
@@ -213,12 +236,13 @@ class WaypointConfig:
 
     @classmethod
     def from_params(
-        cls, values: Mapping[str, float], tau_s: float, tube_extent_m: float
+        cls, values: Mapping[str, float], tau_s: float, tube_extent_m: float,
+        z_accel_m_s2: float = 0.0,
     ) -> WaypointConfig:
         """Build from a parameter mapping (a ParamStore's items or :data:`PARAMS` defaults).
 
         ``delta_m`` is ``tube_extent_m`` (the position extent of the tube eps, from the MPC layer)
-        plus ``DMPC_DELTA_TRK``.
+        plus ``DMPC_DELTA_TRK``; ``z_accel_m_s2`` is the field of that name (MPC layer).
         """
         v = {p.name: p.default for p in PARAMS} | dict(values)
         return cls(
@@ -244,6 +268,10 @@ class WaypointConfig:
             nbr_predict=bool(int(v["DMPC_NBR_PREDICT"])),
             form_brake_m_s2=float(v["DMPC_FORM_BRAKE"]),
             stale_cap_s=float(v["DMPC_STALE_CAP_S"]),
+            goal_turn=float(v["DMPC_GOAL_TURN"]),
+            lead_wait_m=float(v["DMPC_LEAD_WAIT_M"]),
+            lead_wait_dec_m_s2=float(v["DMPC_WAIT_DEC"]),
+            z_accel_m_s2=float(z_accel_m_s2),
         )
 
     @property
@@ -739,6 +767,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
             target = np.array([tx, ty])
         else:
             notes.append("formation:no_leader_plan")
+    to_goal = target is None and inp.goal_ne_m is not None and _finite(inp.goal_ne_m)
     if target is None and inp.goal_ne_m is not None:
         if _finite(inp.goal_ne_m):
             target = np.asarray(inp.goal_ne_m, dtype=float).reshape(2)
@@ -750,6 +779,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     spx, spy = (px - float(z2[0]), py - float(z2[1])) if z2.shape == (2,) else (math.nan,) * 2
     step_ok = math.isfinite(spx) and math.isfinite(spy)
     step_len = math.hypot(spx, spy) if step_ok else math.nan
+    step_prev = np.array([spx, spy])
     if step_ok and step_len > 1e-6:
         theta = math.atan2(spy, spx)
     elif inp.heading_rad is not None and _finite(inp.heading_rad):
@@ -767,6 +797,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     d_hi = cfg.d_max
     if is_leader and formation is not None:
         d_hi = max(min(cfg.v_lead_m_s, cfg.v_max_m_s) * cfg.tau_s, cfg.d_min * 1.001)
+        d_hi = leader_wait_step(cfg, p, theta, inp.point_time_s, formation, neighbours, d_hi,
+                                step_prev, obstacles)
     rows_b = _Rows(*geo.performance_region_rows(0.0, 0.0, theta, cfg.d_min, d_hi, psi,
                                                 cfg.chords), geo.region_labels(cfg.chords))
 
@@ -848,6 +880,9 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         d_ref = min(max(step_len if step_ok else d_hi, cfg.d_min), d_hi)
         r_turn = max(r_turn, d_ref / max(psi_look, 1e-3))
 
+    aim = goal_approach_aim(p, theta, target, float(np.hypot(*step_prev)), psi,
+                            _lateral_room(cfg, step_prev, psi_look), cfg.d_min,
+                            cfg.goal_turn) if to_goal else None
     # --- (1e), leader only: z_form_f = z + off_f, off_f frozen at the previous direction (the
     # course of the new step differs by at most psi, so its error 2 l sin(psi/2) joins the radius).
     rows_e = _Rows()
@@ -878,8 +913,12 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     p00, p01, p11 = 2.0 * (cfg.gamma + t0_), 0.0, 2.0 * (cfg.gamma + t1_)
     P = np.array([[p00, p01], [p01, p11]])
     have_target = target is not None
-    q0, q1 = ((-2.0 * t0_ * (float(target[0]) - px), -2.0 * t1_ * (float(target[1]) - py))
-              if target is not None else (0.0, 0.0))
+    gx, gy = ((float(target[0]) - px, float(target[1]) - py) if target is not None
+              else (0.0, 0.0))
+    if aim is not None:  # the goal is inside our turn circle: on straight first
+        gx, gy = float(aim[0]) - px, float(aim[1]) - py
+        notes.append("goal:beyond_turn")
+    q0, q1 = (-2.0 * t0_ * gx, -2.0 * t1_ * gy) if have_target else (0.0, 0.0)
     q = np.array([q0, q1])
 
     def cost(w: Array) -> float:
@@ -1070,6 +1109,169 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
 @functools.lru_cache(maxsize=8)
 def _z_labels(m: int) -> tuple[str, ...]:
     return tuple(f"1d:{k}" for k in range(m))
+
+
+def leader_wait_step(cfg: WaypointConfig, p: Array, theta: float, point_time_s: float,
+                     formation: Formation, neighbours: Sequence[NeighbourPlan], d_hi: float,
+                     step_prev: Array | None = None, obstacles: Sequence[Obstacle] = ()
+                     ) -> float:
+    """The formation leader's top step length, lowered while a follower is behind its slot.
+
+    The leader plans at ``V_LEAD`` so that followers can catch up at ``V_CRUISE - V_LEAD``
+    (11 m/s by default): a follower a failsafe or a restart took a kilometre out needs minutes,
+    more than a mission may have left. With ``DMPC_LEAD_WAIT_M`` = W > 0, the largest error
+    ``e`` of a follower's current plan (its newest point against its slot about our previous
+    point ``p``, both for the same time) lowers the top step linearly from ``d_hi`` at
+    ``e = W`` to ``d_min`` at ``e = 2 W``. Not counted: a follower whose plan is older than
+    1.5 tau (lost: the leader never waits for an aircraft it cannot hear) and one ahead of its
+    slot along our course (waiting would leave it further out). No wait while an obstacle's
+    edge is within ``DMPC_LOOK_S`` at ``V_MIN`` (440 m) of ``p`` or of a current follower's
+    newest point: near an obstacle a slow leader put itself 44 m and a follower 47 m into it
+    in SITL (the airframe at ``V_MIN`` brakes and turns less than the MPC's model assumes).
+    The top step falls by at most ``DMPC_WAIT_DEC`` tau^2 per step below ``|step_prev|``:
+    the followers in formation must brake as much, and the airframe at idle brakes at only
+    about g / (L/D) (measured in SITL at 0.5 m/s^2: a follower in its slot overran its
+    reference and came within 2.7 m of the slowing leader).
+
+    Parameters
+    ----------
+    cfg : WaypointConfig
+    p : Array
+        The leader's previous point ``z~(t+N-1)``, m.
+    theta : float
+        Its course (direction of B), rad: the frame of the slots.
+    point_time_s : float
+        Time of the new point ``z~(t+N)``, s.
+    formation : Formation
+    neighbours : Sequence[NeighbourPlan]
+    d_hi : float
+        Top step without waiting, m.
+    step_prev : Array, optional
+        The leader's previous step ``z~(t+N-1) - z~(t+N-2)``, m (None: no rate limit).
+    obstacles : Sequence[Obstacle]
+        The (finite) obstacles, predicted to ``point_time_s``.
+
+    Returns
+    -------
+    float
+        Top step, in ``[min(d_hi, 1.001 d_min), d_hi]``, m.
+    """
+    w = cfg.lead_wait_m
+    if not (w > 0.0 and _finite(p, theta, point_time_s)):
+        return d_hi
+    p = np.asarray(p, dtype=float).reshape(2)
+    ahead = geo.unit(theta)
+    worst = 0.0
+    points = [p]
+    for nb in neighbours:
+        sl = formation.slot(nb.uav_id)
+        if sl is None or nb.uav_id == formation.leader_id or not _finite(
+                nb.planned_point_ne_m, nb.point_time_s, sl.l_m, sl.alpha_deg):
+            continue
+        if point_time_s - cfg.tau_s - nb.point_time_s > 0.5 * cfg.tau_s:
+            continue  # stale: lost, not waited for
+        z = np.asarray(nb.planned_point_ne_m, dtype=float)
+        points.append(z)
+        gap = formation_point(p, sl.l_m, sl.alpha_deg, formation.frame, theta) - z
+        if float(gap @ ahead) <= 0.0:
+            continue  # ahead of its slot
+        worst = max(worst, float(np.hypot(*gap)))
+    near = cfg.look_s * cfg.v_min_m_s
+    for ob in obstacles:
+        c = obstacle_centre(ob, point_time_s)
+        if _finite(c, ob.radius_m) and any(
+                float(np.hypot(*(c - z))) - ob.radius_m < near for z in points):
+            return d_hi
+    frac = min(max(worst / w - 1.0, 0.0), 1.0)
+    lo = min(d_hi, 1.001 * cfg.d_min)
+    top = d_hi - frac * (d_hi - lo)
+    if step_prev is not None and _finite(step_prev):
+        slowest = float(np.hypot(*step_prev)) - cfg.lead_wait_dec_m_s2 * cfg.tau_s ** 2
+        top = max(top, min(d_hi, slowest))
+    return top
+
+
+def _lateral_room(cfg: WaypointConfig, step_prev: Array, psi_bz: float) -> float:
+    """The reference's second difference sideways, m: Z's acceleration times tau^2 when the
+    planner gave it, else the turn B and Z allow at the present step times its length."""
+    est = float(np.hypot(*step_prev)) * psi_bz if _finite(step_prev) else 0.0
+    if cfg.z_accel_m_s2 > 0.0:
+        return min(cfg.z_accel_m_s2 * cfg.tau_s ** 2, est) if est > 0.0 else \
+            cfg.z_accel_m_s2 * cfg.tau_s ** 2
+    return est
+
+
+def goal_approach_aim(p: Array, theta: float, goal: Array | None, step_m: float,
+                      psi_b: float, lat_m: float, d_min: float, margin: float) -> Array | None:
+    """Where to aim instead of the goal while a turn towards it cannot reach it, or None.
+
+    Pulled straight at the goal with a bounded turn per step, a goal beside the path, inside
+    the turn circle on its side, is never reached: the path orbits it (measured: the chaos
+    leader after its detour round a dead aircraft's region). The turn radius at step length
+    ``d`` is ``R(d) = max(d / psi_b, d^2 / a)``: B's turn ``psi_b`` per step, or the lateral
+    second difference ``a`` = ``lat_m`` that Z allows (its acceleration times tau^2).
+    Dubins-like, with the circle's centre ``margin R`` to the goal's side of ``p``:
+
+    - goal outside the circle at the present speed: None (aim at the goal, as (2));
+    - else outside the circle at ``d_min``: aim at the goal (abeam on its side if it is
+      behind), but ``d_min`` away (the cost's optimum ``T / (T + gamma)`` of it is about
+      ``d_min``): slow down, which tightens the turn;
+    - else straight ahead, ``d_min`` away: on, slowly, until the goal is outside that circle;
+    - a goal straight behind: abeam on the right (the pull straight back is symmetric and,
+      projected on B, leaves the course as it is).
+
+    Parameters
+    ----------
+    p : Array
+        Present point ``z~(t+N-1)`` (north, east), m.
+    theta : float
+        Present course (direction of B), rad from north.
+    goal : Array or None
+        The goal, m; None gives None.
+    step_m : float
+        Present step length ``|z~(t+N-1) - z~(t+N-2)|``, m.
+    psi_b : float
+        Turn per step B allows, rad.
+    lat_m : float
+        Second difference (1d)'s Z allows the reference, m (its acceleration times tau^2).
+    d_min : float
+        Shortest step of B, m.
+    margin : float
+        Factor on the turn radius; <= 0 gives None (off).
+
+    Returns
+    -------
+    Array or None
+        The point to aim at, or None to aim at the goal itself.
+    """
+    if goal is None or not margin > 0.0 or not _finite(p, goal, theta, step_m, psi_b, lat_m):
+        return None
+    p = np.asarray(p, dtype=float).reshape(2)
+    rel = np.asarray(goal, dtype=float).reshape(2) - p
+    dist = float(np.hypot(*rel))
+    if dist <= d_min:
+        return None
+    ahead = geo.unit(theta)
+    cross = float(ahead[0] * rel[1] - ahead[1] * rel[0])  # > 0: the goal is on our right
+    side = math.copysign(0.5 * math.pi, cross)
+    if float(ahead @ rel) < 0.0 and abs(cross) < 1e-3 * dist:
+        return p + dist * geo.unit(theta + side)  # straight behind: the pull back is symmetric
+    lat = max(lat_m, 1e-6)
+
+    def inside(d: float) -> bool:
+        r = margin * max(d / max(psi_b, 1e-6), d * d / lat)
+        return float(np.hypot(*(rel - r * geo.unit(theta + side)))) < r
+
+    if not inside(max(step_m, d_min)):
+        return None
+    k = 1.0 + 1e-3  # a hair over d_min, so that B's d_min row does not bind on the optimum
+    gamma_t = 1.2  # (T + gamma) / T at the defaults; only sets how close the optimum lands
+    if not inside(d_min):
+        # Slowly towards it; a goal behind us is turned to on its side (straight behind,
+        # the right), since the pull straight back is symmetric and leaves the course as it is.
+        to = rel / dist if float(ahead @ rel) > 0.0 else geo.unit(theta + side)
+        return p + gamma_t * k * d_min * to
+    return p + gamma_t * k * d_min * ahead
 
 
 def _turn_margins(n: Array, lo: Array, hi: Array, r_turn: float) -> Array:
