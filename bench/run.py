@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+import autopilot  # noqa: F401 - before numpy: one BLAS thread (autopilot/__init__.py)
+
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
 SUITES = ["world", "dmpc", "stack", "links", "wire"]

@@ -90,7 +90,7 @@ class DmpcPlanner:
         self.gen = WaypointGenerator(self.wcfg, uav_id, self.window[-1], heading)
         self.gen.z_prev2 = self.window[-2].copy() if self.N > 1 else z0 - step_len * u
         x_ref0 = np.array([z0[0], step_len / self.tau * u[0], z0[1], step_len / self.tau * u[1]])
-        self.sref = StateReference(self.mpc.model, self.cfg.reference, x_ref0)
+        self.sref = StateReference(self.mpc.model, self.cfg.reference, x_ref0, n=self.N)
         self._clock = clock
         self.steps = 0
         self.reinit_m = float(v["DMPC_REINIT_M"])

@@ -189,15 +189,20 @@ class StateReference:
         LQ weights and the feedforward switch.
     x0 : array_like
         Initial reference state (usually the aircraft's measured state).
+    n : int, optional
+        The window's length N, when known: its matrix is built at once.
     """
 
-    def __init__(self, model: NominalModel, cfg: ReferenceConfig, x0: ArrayLike) -> None:
+    def __init__(self, model: NominalModel, cfg: ReferenceConfig, x0: ArrayLike,
+                 n: int | None = None) -> None:
         self.model = model
         self.cfg = cfg
         self.gain = reference_gain(model, cfg)
         self.state = ReferenceState.at(x0)
         self._maps: dict[int, FloatArray] = {}
         """:func:`reference_window_map` by window length."""
+        if n is not None:  # built now, not in the first step (it takes a few ms)
+            self._maps[n] = reference_window_map(model, self.gain, n, cfg.feedforward)
 
     def reset(self, x0: ArrayLike) -> None:
         """Restart the reference at ``x0`` with a zero integral."""
