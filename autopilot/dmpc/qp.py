@@ -524,6 +524,13 @@ class PlanarSolver:
             z0, z1, clamp = (hk * a1 - hj * g1) / dd, (g0 * hj - a0 * hk) / dd, j
         return PlanarState(st.data, z0, z1, line, clamp, rows, None, "")
 
+    def point(self, st: PlanarState) -> tuple[float, float] | None:
+        """The optimum of a state, or None (infeasible, failed, non-finite): :meth:`result`
+        without its bookkeeping (multipliers, objective), for callers that want the point."""
+        if st.status is not None or not (math.isfinite(st.z0) and math.isfinite(st.z1)):
+            return None
+        return st.z0, st.z1
+
     def result(self, st: PlanarState, t0: float) -> QPResult:
         """The :class:`QPResult` of a state (``t0``: when the solve began, by ``clock``)."""
         if st.status is not None:

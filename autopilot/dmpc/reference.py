@@ -634,12 +634,9 @@ class _StepQP:
             ha = np.array([*pre.h, *h], dtype=np.float64)
             return _solve_qp(self.P, self.q, *_needed(Ga, ha, self.r_b), self.solver, self.clock)
         t0 = self.planar.clock()
-        res = self.planar.result(self.planar.add_rows(pre.state, self._rows(G, h, len(pre.G))),
-                                 t0)
-        self.clock[0] += res.solve_time_s
-        if res.status is not SolveStatus.OPTIMAL or res.solution is None:
-            return None
-        return res.solution
+        z = self.planar.point(self.planar.add_rows(pre.state, self._rows(G, h, len(pre.G))))
+        self.clock[0] += self.planar.clock() - t0
+        return None if z is None else np.array(z)
 
 
 @dataclass(frozen=True, slots=True)
