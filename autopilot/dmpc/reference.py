@@ -614,8 +614,8 @@ class _StepQP:
     def _rows(self, G: Sequence[tuple[float, float]], h: Sequence[float], k0: int
               ) -> list[tuple[float, float, float, int]]:
         r_b = self.r_b
-        return [(g0, g1, hv, k0 + k) for k, ((g0, g1), hv) in enumerate(zip(G, h, strict=True))
-                if not (hv >= 0.0 and math.hypot(g0, g1) * r_b <= hv)]
+        return [(g[0], g[1], hv, k0 + k) for k, (g, hv) in enumerate(zip(G, h, strict=True))
+                if _binds(g, hv, r_b)]
 
     def prefix(self, G: Sequence[tuple[float, float]], h: Sequence[float]) -> _Prefix:
         """Rows shared by several QPs, for :meth:`solve`."""
@@ -877,17 +877,19 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         d_ref = min(max(step_len if step_ok else d_hi, cfg.d_min), d_hi)
         r_turn = max(r_turn, d_ref / max(psi_look, 1e-3))
 
-    aim = goal_approach_aim(p, theta, target, float(np.hypot(*step_prev)), psi,
-                            _lateral_room(cfg, step_prev, psi_look), cfg.d_min,
-                            cfg.goal_turn) if to_goal else None
+    aim = goal_approach_aim(p, theta, target, step_len, psi,
+                            _lateral_room(cfg, step_prev, psi_look), cfg.d_min, cfg.goal_turn,
+                            (min(cfg.t_gain) + cfg.gamma) / min(cfg.t_gain)) if to_goal else None
     # --- (1e), leader only: z_form_f = z + off_f, off_f frozen at the previous direction (the
     # course of the new step differs by at most psi, so its error 2 l sin(psi/2) joins the radius).
     rows_e = _Rows()
     # (n, c, label): n . w >= c, for the look-ahead
     e_edges: list[tuple[Array | tuple[float, float], float, str]] = []
     if is_leader and formation is not None:
-        obs_rel = [(ob, (oc := obstacle_centre(ob, inp.point_time_s).tolist())[0] - px,
-                    oc[1] - py, obstacle_speed(ob)) for ob in obstacles]
+        # The obstacles' centres relative to p, as their hazards (1b) have them (in order).
+        obs_rel = [(ob, hz.cx, hz.cy, obstacle_speed(ob)) for ob, hz in
+                   zip(obstacles, (hz for hz in hazards if hz.label.startswith("1b:")),
+                       strict=True)]
         for sl in formation.slots:
             if sl.uav_id == inp.uav_id or not _finite(sl.l_m, sl.alpha_deg):
                 continue
@@ -1199,7 +1201,8 @@ def _lateral_room(cfg: WaypointConfig, step_prev: Array, psi_bz: float) -> float
 
 
 def goal_approach_aim(p: Array, theta: float, goal: Array | None, step_m: float,
-                      psi_b: float, lat_m: float, d_min: float, margin: float) -> Array | None:
+                      psi_b: float, lat_m: float, d_min: float, margin: float,
+                      lag: float = 1.2) -> Array | None:
     """Where to aim instead of the goal while a turn towards it cannot reach it, or None.
 
     Pulled straight at the goal with a bounded turn per step, a goal beside the path, inside
@@ -1235,6 +1238,9 @@ def goal_approach_aim(p: Array, theta: float, goal: Array | None, step_m: float,
         Shortest step of B, m.
     margin : float
         Factor on the turn radius; <= 0 gives None (off).
+    lag : float
+        ``(T + gamma) / T`` of the cost (2): its optimum lands ``1 / lag`` of the way to the
+        aim, so an aim ``lag d_min`` away gives a step of about ``d_min`` (1.2 at the defaults).
 
     Returns
     -------
@@ -1262,13 +1268,12 @@ def goal_approach_aim(p: Array, theta: float, goal: Array | None, step_m: float,
     if not inside(max(step_m, d_min)):
         return None
     k = 1.0 + 1e-3  # a hair over d_min, so that B's d_min row does not bind on the optimum
-    gamma_t = 1.2  # (T + gamma) / T at the defaults; only sets how close the optimum lands
     if not inside(d_min):
         # Slowly towards it; a goal behind us is turned to on its side (straight behind,
         # the right), since the pull straight back is symmetric and leaves the course as it is.
         to = rel / dist if float(ahead @ rel) > 0.0 else geo.unit(theta + side)
-        return p + gamma_t * k * d_min * to
-    return p + gamma_t * k * d_min * ahead
+        return p + lag * k * d_min * to
+    return p + lag * k * d_min * ahead
 
 
 def _turn_margins(n: Array, lo: Array, hi: Array, r_turn: float) -> Array:

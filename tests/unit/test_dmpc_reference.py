@@ -504,3 +504,25 @@ def test_edge_selection_is_the_argmax_of_rho_6_on_random_geometry() -> None:
         k = [i for i in range(edges) if np.allclose(normals[i], n)][0]
         assert rho[k] >= rho.max() - 1e-9 * (1.0 + abs(rho.max()))
         assert cc == pytest.approx(offsets[k], rel=1e-12, abs=1e-9)
+
+
+def test_plain_float_twins_equal_their_array_forms() -> None:
+    # The hot path's scalar forms must stay the same formulas as the array forms they copy.
+    from autopilot.dmpc.reference import _turn_margin, _turn_margins, formation_point_xy
+
+    rng = np.random.default_rng(9)
+    for _ in range(500):
+        a = float(rng.uniform(-math.pi, math.pi))
+        n = np.array([math.cos(a), math.sin(a)])
+        lo = float(rng.uniform(-4.0, 4.0))
+        hi = lo + float(rng.uniform(0.0, 0.5))
+        r = float(rng.uniform(0.0, 900.0))
+        want = float(_turn_margins(n, np.array([lo]), np.array([hi]), r)[0])
+        assert _turn_margin(float(n[0]), float(n[1]), lo, hi, r) == pytest.approx(
+            want, rel=1e-12, abs=1e-9)
+        z = rng.normal(0.0, 1000.0, 2)
+        l_m, alpha, course = float(rng.uniform(50, 300)), float(rng.uniform(-180, 180)), a
+        for frame in ("leader_course", "inertial"):
+            fx, fy = formation_point_xy(float(z[0]), float(z[1]), l_m, alpha, frame, course)
+            assert np.allclose([fx, fy], formation_point(z, l_m, alpha, frame, course),
+                               rtol=1e-12, atol=1e-9)
