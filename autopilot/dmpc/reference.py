@@ -872,8 +872,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # the present step length over that turn.
     psi_look, r_turn = psi, d_hi / max(psi, 1e-6)
     if rows_z.labels:
-        psi_look = _max_turn_in(np.array(rows_b.G + rows_z.G), np.array(rows_b.h + rows_z.h),
-                                theta, psi)
+        psi_look = _max_turn_in(rows_b.G + rows_z.G, rows_b.h + rows_z.h, theta, psi)
         d_ref = min(max(step_len if step_ok else d_hi, cfg.d_min), d_hi)
         r_turn = max(r_turn, d_ref / max(psi_look, 1e-3))
 
@@ -1387,43 +1386,58 @@ def _solve_soft(P: Array, q: Array, rows: _Rows, soft: _Rows, solver: QPSolver,
     return np.asarray(x[:2], dtype=float), max(0.0, float(x[2]))
 
 
-def _max_turn_in(G: Array, h: Array, theta: float, psi: float, n: int = 16) -> float:
+def _max_turn_in(G: Sequence[tuple[float, float]], h: Sequence[float], theta: float,
+                 psi: float, n: int = 16) -> float:
     """Largest turn ``phi <= psi`` (both sides: the smaller) for which the ray at
     ``theta +- phi`` from the previous point meets ``B`` and ``Z`` together (0 if only straight
     ahead does, ``psi`` if ``Z`` does not limit the turn).
 
-    ``(G, h)``: the rows of B then Z. :func:`_ray_interval` for the ``2 (n + 1)`` rays at
-    once (the same tests, in arrays)."""
-    grid, both = _turn_grid(psi, n)
-    ang = theta + both
-    U = np.empty((2 * (n + 1), 2))
-    np.cos(ang, out=U[:, 0])
-    np.sin(ang, out=U[:, 1])
-    GU = U @ G.T  # (2 (n + 1), m): row k's g . u
-    pos, neg = GU > 1e-12, GU < -1e-12
-    hb = h[None, :]
-    t_hi = np.divide(hb, GU, out=np.full(GU.shape, np.inf), where=pos).min(axis=1)
-    t_lo = np.divide(hb, GU, out=np.full(GU.shape, -np.inf), where=neg).max(axis=1)
-    np.maximum(t_lo, 0.0, out=t_lo)
-    ok_ = (t_hi < np.inf) & (t_lo <= t_hi + 1e-9)
-    par = ~(pos | neg)  # rays parallel to a row: blocked if the row excludes the origin
-    if par.any():
-        ok_ &= ~(par & (h < -1e-9)).any(axis=1)
-    ok = ok_.reshape(2, n + 1).tolist()
+    ``(G, h)``: the rows of B then Z, as plain pairs and floats. Per side, the first of the
+    ``n + 1`` turns from ``psi`` down to 0 whose ray passes :func:`_ray_interval`'s tests. The
+    rays that meet a bounded convex set from a point form one arc of directions (B is bounded),
+    so when straight ahead passes, the turns that pass on a side run from 0 up to some grid
+    turn: found by bisection, ~5 rays a side where a scan took ~13 (Z limits the turn in most
+    steps). When straight ahead does not pass, the side is scanned from the top."""
+    grid = _turn_grid(psi, n)
+    rows = list(zip(G, h, strict=True))
+
+    def meets(a: float) -> bool:
+        u0, u1 = math.cos(a), math.sin(a)
+        lo, hi = 0.0, math.inf
+        for (g0, g1), hv in rows:
+            gu = g0 * u0 + g1 * u1
+            if gu > 1e-12:
+                if hv / gu < hi:
+                    hi = hv / gu
+            elif gu < -1e-12:
+                if hv / gu > lo:
+                    lo = hv / gu
+            elif hv < -1e-9:  # parallel to the row, which excludes the origin
+                return False
+        return hi < math.inf and lo <= hi + 1e-9
+
+    straight = meets(theta + grid[n])
     best = psi
-    for side in ok:
-        # The first hit from the full turn down; none on a side: straight ahead only.
-        best = min(best, grid[side.index(True)]) if True in side else 0.0
+    for sign in (1.0, -1.0):
+        if straight:
+            lo_i, hi_i = -1, n  # grid[hi_i] passes, grid[lo_i] fails (-1: above psi)
+            while hi_i - lo_i > 1:
+                mid = (lo_i + hi_i) // 2
+                if meets(theta + sign * grid[mid]):
+                    hi_i = mid
+                else:
+                    lo_i = mid
+            found = grid[hi_i]
+        else:
+            found = next((phi for phi in grid[:n] if meets(theta + sign * phi)), 0.0)
+        best = min(best, found)
     return best
 
 
 @functools.lru_cache(maxsize=8)
-def _turn_grid(psi: float, n: int) -> tuple[list[float], Array]:
-    """The turns :func:`_max_turn_in` tries, ``psi`` down to 0, and both sides of them."""
-    phis = np.linspace(psi, 0.0, n + 1)
-    both = np.concatenate((phis, -phis))
-    both.setflags(write=False)
-    return phis.tolist(), both
+def _turn_grid(psi: float, n: int) -> tuple[float, ...]:
+    """The turns :func:`_max_turn_in` tries, ``psi`` down to 0."""
+    return tuple(np.linspace(psi, 0.0, n + 1).tolist())
 
 
 def _clearance(points: Array, hazards: Sequence[_Hazard], tier: int = 0) -> Array:
