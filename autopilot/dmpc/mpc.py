@@ -470,7 +470,10 @@ class TubeMPC:
         """
         x, xr, ur = self._check(x_measured, x_ref_window, u_ref_window)
         self.step_count += 1
-        if np.isfinite(x).all() and np.isfinite(xr).all() and np.isfinite(ur).all():
+        # One sum settles nearly every step (a NaN or inf anywhere makes it non-finite); only
+        # a non-finite sum is looked at element by element (finite values whose sum overflows).
+        if math.isfinite(float(x.sum()) + float(xr.sum()) + float(ur.sum())) or (
+                np.isfinite(x).all() and np.isfinite(xr).all() and np.isfinite(ur).all()):
             prob, yoff = self._problem(x, xr, ur)
             res = self.solver.solve(prob)
         else:

@@ -84,9 +84,12 @@ class QPProblem:
 
     def is_finite_vectors(self) -> bool:
         """:meth:`is_finite` for f and the bounds only (H and A known to be finite)."""
-        # One sum catches NaN or inf anywhere in f (inf - inf is NaN too).
-        return bool(math.isfinite(self.f.sum()) and not np.isnan(self.lo).any()
-                    and not np.isnan(self.hi).any())
+        # One sum catches NaN or inf anywhere in f (inf - inf is NaN too); lo <= hi everywhere
+        # (any comparison with a NaN is False) clears both bounds at once in nearly every
+        # solve, else they are looked at one by one (an infeasible lo > hi is not bad data).
+        return bool(math.isfinite(self.f.sum()) and (
+            bool((self.lo <= self.hi).all())
+            or not (np.isnan(self.lo).any() or np.isnan(self.hi).any())))
 
     def violation(self, z: FloatArray) -> float:
         """Largest scaled constraint violation of ``z``."""
@@ -107,9 +110,9 @@ class QPProblem:
         if self.m == 0:
             return True
         az = self.A @ z
-        if not math.isfinite(az.sum()):
-            return False
-        if float(np.max(np.maximum(az - self.hi, self.lo - az))) <= tol:
+        d = az - self.hi
+        np.maximum(d, self.lo - az, out=d)
+        if float(d.max()) <= tol:  # False for a NaN anywhere (then violation() says inf)
             return True
         return self.violation(z) <= tol
 

@@ -1609,6 +1609,7 @@ class WaypointGenerator:
         self.z_prev = np.asarray(z0, dtype=float).reshape(2).copy()
         self.z_prev2 = self.z_prev - cfg.d_min * geo.unit(heading0_rad)
         self.counts: dict[WaypointStatus, int] = {s: 0 for s in WaypointStatus}
+        self._fallbacks = 0  # the FALLBACK_* part of counts, kept as it grows (read every step)
         self.stale_caps = 0
         """Steps in which a lost neighbour's circle was held at DMPC_STALE_CAP_S."""
         self.last: WaypointResult | None = None
@@ -1628,6 +1629,7 @@ class WaypointGenerator:
             self.uav_id, point_time_s, self.z_prev, self.z_prev2, goal_ne_m, neighbours,
             obstacles, formation, region_z))
         self.counts[res.status] += 1
+        self._fallbacks += res.status.is_fallback
         self.stale_caps += any(n.endswith(":stale_cap") for n in res.notes)
         if res.status is not WaypointStatus.FALLBACK_INVALID:
             self.z_prev2, self.z_prev = self.z_prev, res.point.copy()
@@ -1654,7 +1656,7 @@ class WaypointGenerator:
     @property
     def fallback_count(self) -> int:
         """Steps that ended in a fallback (any ``FALLBACK_*`` status)."""
-        return sum(n for s, n in self.counts.items() if s.is_fallback)
+        return self._fallbacks
 
 
 def paper_formation(leader_id: int = 0, frame: FormationFrame = "leader_course") -> Formation:
