@@ -18,7 +18,7 @@ import selectors
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from autopilot import commander as commander_mod
@@ -419,6 +419,8 @@ class AutopilotProcess:
             "est_att_max_deg": st.est.max_att_deg,
             "est_samples": st.est.samples,
             "mode": self.ap.commander.mode.name,
+            # Per UDP link: datagrams and frames sent (per destination), received, refused.
+            "udp_links": {n: asdict(lk.stats) for n, lk in self.links.links.items()},
             **_signing_report(self.ap.server.signing),
         }
 

@@ -7,6 +7,8 @@
 
 This module moves bytes only; parsing and routing between the links are the server's
 (:meth:`autopilot.mavlink.server.MavlinkServer.handle` returns frames for either link).
+:meth:`UdpLinks.send` packs the frames of one call for a link into as few datagrams as fit in
+:data:`MAX_PACKED` bytes (in order); MAVLink-over-UDP receivers parse every frame of a datagram.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ COMPANION_BASE_PORT = 14540
 MAX_PEERS = 8
 """Remembered peers per link; the least recently heard is forgotten first."""
 MAX_DATAGRAM = 65535
+MAX_PACKED = 1400  # under a typical 1,500-byte MTU (less IP/UDP headers): never IP-fragmented
+"""Payload bytes of one packed datagram of frames; a single larger frame still goes alone."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +66,8 @@ class UdpStats:
 
     rx_datagrams: int = 0
     tx_datagrams: int = 0
+    tx_frames: int = 0
+    """Frames in the datagrams sent (per destination, as tx_datagrams)."""
     tx_errors: int = 0
     """Sends refused by the OS (buffer full, nobody listening: ICMP port unreachable)."""
 
@@ -120,12 +126,14 @@ class UdpLink:
         dest += [p for p in self.peers if p not in dest]
         return dest
 
-    def send(self, data: bytes) -> None:
-        """Send one datagram to every destination; OS refusals are counted, not raised."""
+    def send(self, data: bytes, frames: int = 1) -> None:
+        """Send one datagram (of ``frames`` frames) to every destination; OS refusals are
+        counted, not raised."""
         for addr in self.destinations():
             try:
                 self.sock.sendto(data, addr)
                 self.stats.tx_datagrams += 1
+                self.stats.tx_frames += frames
             except OSError as exc:
                 if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS,
                                      errno.EWOULDBLOCK, errno.EHOSTUNREACH, errno.ENETUNREACH):
@@ -134,6 +142,28 @@ class UdpLink:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def pack(frames: Sequence[bytes], limit: int = MAX_PACKED) -> list[tuple[bytes, int]]:
+    """Concatenate frames, in order, into datagrams of at most ``limit`` bytes.
+
+    Returns (datagram, number of frames in it); a frame longer than ``limit`` is a datagram of
+    its own. Frames are never split.
+    """
+    if len(frames) == 1:
+        return [(frames[0], 1)]
+    out: list[tuple[bytes, int]] = []
+    run: list[bytes] = []
+    size = 0
+    for f in frames:
+        if run and size + len(f) > limit:
+            out.append((b"".join(run), len(run)))
+            run, size = [], 0
+        run.append(f)
+        size += len(f)
+    if run:
+        out.append((b"".join(run), len(run)))
+    return out
 
 
 @dataclass
@@ -164,11 +194,20 @@ class UdpLinks:
         return out
 
     def send(self, frames: Iterable[tuple[str, bytes]]) -> None:
-        """Send frames as the server returns them: (link name, bytes)."""
+        """Send frames as the server returns them: (link name, bytes).
+
+        A link's frames go out in their order, packed into datagrams of up to
+        :data:`MAX_PACKED` bytes (:func:`pack`): one ``sendto`` per datagram and destination.
+        Frames for a link that does not exist are dropped.
+        """
+        by_link: dict[str, list[bytes]] = {}
         for name, data in frames:
-            link = self.links.get(name)
-            if link is not None:
-                link.send(data)
+            if name in self.links:
+                by_link.setdefault(name, []).append(data)
+        for name, datas in by_link.items():
+            link = self.links[name]
+            for datagram, n in pack(datas):
+                link.send(datagram, n)
 
     def close(self) -> None:
         for link in self.links.values():

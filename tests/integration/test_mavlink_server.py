@@ -27,7 +27,7 @@ from autopilot.commander import Commander, Mode  # noqa: E402
 from autopilot.geo import GeoOrigin  # noqa: E402
 from autopilot.mavlink import server as srv  # noqa: E402
 from autopilot.mavlink.server import MavlinkServer  # noqa: E402
-from autopilot.mavlink.udp import LinkConfig, UdpLinks, default_links  # noqa: E402
+from autopilot.mavlink.udp import MAX_PACKED, LinkConfig, UdpLinks, default_links, pack  # noqa: E402
 from autopilot.msg.estimate import VehicleEstimate  # noqa: E402
 from autopilot.params import ParamStore, ParamTable  # noqa: E402
 
@@ -789,6 +789,113 @@ def test_port_clash_names_the_port() -> None:
             UdpLinks([LinkConfig("companion", ("127.0.0.1", port))])
     finally:
         s.close()
+
+
+def _raw_receiver() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(2.0)
+    return s
+
+
+def _datagrams(sock: socket.socket, total_bytes: int) -> list[bytes]:
+    """Datagrams from ``sock`` until ``total_bytes`` have come (or 2 s without one)."""
+    out: list[bytes] = []
+    while sum(map(len, out)) < total_bytes:
+        out.append(sock.recv(65536))
+    return out
+
+
+def test_frames_of_one_send_are_packed_per_link_in_order() -> None:
+    """UdpLinks.send packs each link's frames into datagrams of at most MAX_PACKED bytes, in
+    order (an oversize piece alone); pymavlink, raw and through mavutil, reads every frame."""
+    enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def frame(k: int) -> bytes:
+        m = [enc.heartbeat_encode(1, 3, 0, 0, 3),
+             enc.attitude_encode(k, 0.1, 0.2, 0.3 + k, 0.01, 0.02, 0.03),
+             enc.global_position_int_encode(k, 473977420 + k, 85455940, 500000, 12000, 1, 2, 3, 9),
+             enc.statustext_encode(6, f"status text number {k} of this test".encode()),
+             enc.local_position_ned_encode(k, 1.0 + k, 2.0, -100.0, 20.0, 1.0, 0.0)][k % 5]
+        return bytes(m.pack(enc))
+
+    # One piece larger than the limit: six FILE_TRANSFER_PROTOCOL frames in one bytes object.
+    big_parts = [bytes(enc.file_transfer_protocol_encode(0, 255, 190, bytes(range(1, 252)))
+                       .pack(enc)) for _ in range(6)]
+    big = b"".join(big_parts)
+    assert len(big) > MAX_PACKED
+    gcs_frames = [frame(k) for k in range(40)] + [big] + [frame(k) for k in range(40, 50)]
+    comp_frames = [frame(k) for k in range(100, 160)]
+    # What a parser should find on each link: every MAVLink frame, in order.
+    want = {"gcs": gcs_frames[:40] + big_parts + gcs_frames[41:], "companion": comp_frames}
+    gcs_raw, comp_raw = _raw_receiver(), _raw_receiver()
+    gcs_port = free_udp_port()
+    client = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", dialect="development")
+    links = UdpLinks([
+        LinkConfig("gcs", ("127.0.0.1", 0), (gcs_raw.getsockname(), ("127.0.0.1", gcs_port))),
+        LinkConfig("companion", ("127.0.0.1", 0), (comp_raw.getsockname(),))])
+    try:
+        # The links' frames interleaved, as the server returns them; one for no link at all.
+        mixed: list[tuple[str, bytes]] = [("nowhere", frame(0))]
+        for k in range(max(len(gcs_frames), len(comp_frames))):
+            mixed += [("gcs", f) for f in gcs_frames[k:k + 1]]
+            mixed += [("companion", f) for f in comp_frames[k:k + 1]]
+        links.send(mixed)
+        for sock, frames, name in ((gcs_raw, gcs_frames, "gcs"),
+                                   (comp_raw, comp_frames, "companion")):
+            got = _datagrams(sock, sum(map(len, frames)))
+            assert b"".join(got) == b"".join(frames)  # every frame, in order, none split
+            assert 1 < len(got) < len(frames) / 4  # packed
+            assert all(len(d) <= MAX_PACKED for d in got if d != big)
+            assert (big in got) == (name == "gcs")  # the oversize piece alone, unsplit
+            # No frame split across datagrams, and packed greedily: no datagram could also have
+            # taken the frame that starts the next one.
+            first, i = [], 0
+            for d in got:
+                first.append(i)
+                size = 0
+                while size < len(d):
+                    size += len(frames[i])
+                    i += 1
+                assert size == len(d)
+            assert all(len(got[j]) + len(frames[first[j + 1]]) > MAX_PACKED
+                       for j in range(len(got) - 1))
+            st = links.links[name].stats
+            n_dest = len(links.links[name].destinations())
+            assert st.tx_datagrams == len(got) * n_dest and st.tx_frames == len(frames) * n_dest
+            assert st.tx_errors == 0
+            # pymavlink's own parser finds every frame of each packed datagram.
+            rx = mav.MAVLink(None)
+            msgs = [m for d in got for m in rx.parse_buffer(d) or []]
+            assert [bytes(m.get_msgbuf()) for m in msgs] == want[name]
+            assert rx.total_receive_errors == 0
+        # A MAVLink client as MAVProxy and pymavlink scripts use it (mavutil) reads them all.
+        seen: list[bytes] = []
+        quiet = 0
+        while len(seen) < len(want["gcs"]) and quiet < 20:
+            m = client.recv_match(blocking=True, timeout=0.1)
+            if m is None:
+                quiet += 1
+                continue
+            seen.append(bytes(m.get_msgbuf()))
+        assert seen == want["gcs"]
+    finally:
+        links.close()
+        gcs_raw.close()
+        comp_raw.close()
+        client.close()
+
+
+def test_pack_limits_and_order() -> None:
+    frames = [bytes([0xFD, n]) + bytes(n + 10) for n in (100, 250, 250, 250, 250, 250, 40, 3)]
+    out = pack(frames, limit=600)
+    assert b"".join(d for d, _ in out) == b"".join(frames)
+    assert [n for _, n in out] == [2, 2, 4]
+    assert all(len(d) <= 600 for d, _ in out)
+    huge = bytes(2000)
+    assert pack([b"ab", huge, b"cd"], limit=600) == [(b"ab", 1), (huge, 1), (b"cd", 1)]
+    assert pack([huge]) == [(huge, 1)]
+    assert pack([]) == []
 
 
 def test_mavutil_set_mode_by_name_as_mavproxy(sim: Sim) -> None:

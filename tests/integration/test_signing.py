@@ -90,10 +90,11 @@ class Peer:
                 data = self.sock.recv(65536)
             except BlockingIOError:
                 break
-            try:  # the server sends one frame per datagram
-                self.inbox.append(self.rx.decode(bytearray(data)))
-            except mav.MAVError:
-                self.refused += 1  # pymavlink refused its signature
+            for frame in _frames(data):  # the links pack several frames into a datagram
+                try:
+                    self.inbox.append(self.rx.decode(bytearray(frame)))
+                except mav.MAVError:
+                    self.refused += 1  # pymavlink refused its signature
 
     def take(self, kind: str, pred: Any = None) -> Any:
         for i, m in enumerate(self.inbox):
@@ -106,6 +107,18 @@ class Peer:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def _frames(data: bytes) -> list[bytes]:
+    """Split a datagram into its MAVLink 2 frames by their lengths (no verification: that is
+    pymavlink's decode); bytes that do not start a v2 frame are left as one piece."""
+    out = []
+    while data:
+        n = 12 + data[1] + (13 if data[2] & 0x01 else 0) if data[0] == 0xFD and len(data) > 2 \
+            else len(data)
+        out.append(data[:n])
+        data = data[n:]
+    return out
 
 
 class Rig:
