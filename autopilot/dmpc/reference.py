@@ -614,8 +614,9 @@ class _StepQP:
     def _rows(self, G: Sequence[tuple[float, float]], h: Sequence[float], k0: int
               ) -> list[tuple[float, float, float, int]]:
         r_b = self.r_b
+        hypot = math.hypot  # _binds, inlined: it runs for every row of every QP
         return [(g[0], g[1], hv, k0 + k) for k, (g, hv) in enumerate(zip(G, h, strict=True))
-                if _binds(g, hv, r_b)]
+                if not (hv >= 0.0 and hypot(g[0], g[1]) * r_b <= hv)]
 
     def prefix(self, G: Sequence[tuple[float, float]], h: Sequence[float]) -> _Prefix:
         """Rows shared by several QPs, for :meth:`solve`."""
@@ -686,7 +687,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     qp_time = [0.0]
     notes: list[str] = []
     p = np.asarray(inp.z_prev, dtype=float).reshape(-1)
-    if p.shape != (2,) or not _finite(p):
+    if p.shape != (2,) or not (math.isfinite(p[0]) and math.isfinite(p[1])):
         alt = np.asarray(inp.z_prev2, dtype=float).reshape(-1)
         if alt.shape == (2,) and _finite(alt):
             pt = alt
@@ -709,7 +710,11 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     for nb in inp.neighbours:
         if nb.uav_id == inp.uav_id:
             continue
-        if not (_finite(nb.planned_point_ne_m, nb.point_time_s, nb.radius_m, nb.delta_m)
+        pp = nb.planned_point_ne_m
+        # One finite sum settles the usual plan; anything else gets the full check.
+        if not ((len(pp) == 2 and math.isfinite(pp[0] + pp[1] + nb.point_time_s + nb.radius_m
+                                                + nb.delta_m)
+                 or _finite(pp, nb.point_time_s, nb.radius_m, nb.delta_m))
                 and nb.radius_m >= 0 and nb.delta_m >= 0):
             notes.append(f"1a:uav{nb.uav_id}:nonfinite")
             continue
@@ -849,8 +854,10 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                                                           d_hi * math.sin(theta))
     rows_h = _Rows()
     for hz in hazards:
-        g, hv = _hazard_row(hz, cfg.uav_right_rule, own, cfg.d_min)
-        rows_h.add(g, hv, hz.label)
+        g, hv = _hazard_row(hz, cfg.uav_right_rule, own, cfg.d_min)  # floats already
+        rows_h.G.append(g)
+        rows_h.h.append(hv)
+        rows_h.labels.append(hz.label)
 
     # --- (1d)
     rows_z = _Rows()
@@ -1322,18 +1329,23 @@ def _slice_rows(theta: float, psi: float, k: int, r_turn: float,
     edges += [(float(n[0]), float(n[1]), c, f"look:{lab}", 1.0) for n, c, lab in e_edges
               if c + r_turn > -r_b]
     out = []
+    labels = _slice_labels(k)
     for i in range(k):
         lo = theta - psi + 2.0 * psi * i / k
         hi = theta - psi + 2.0 * psi * (i + 1) / k
-        extra = _Rows()
-        extra.add((-math.sin(hi), math.cos(hi)), 0.0, f"look:slice{i}+")
-        extra.add((math.sin(lo), -math.cos(lo)), 0.0, f"look:slice{i}-")
+        extra = _Rows([(-math.sin(hi), math.cos(hi)), (math.sin(lo), -math.cos(lo))], [0.0, 0.0],
+                      list(labels[i]))
         for nx, ny, c, lab, scale in edges:
             m = scale * _turn_margin(nx, ny, lo, hi, r_turn)
             if m > 0.0:
                 extra.add((-nx, -ny), -(c + m), lab)
         out.append(extra)
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _slice_labels(k: int) -> tuple[tuple[str, str], ...]:
+    return tuple((f"look:slice{i}+", f"look:slice{i}-") for i in range(k))
 
 
 def _binds(g: tuple[float, float], hv: float, r_b: float) -> bool:
