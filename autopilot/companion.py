@@ -241,7 +241,7 @@ class Companion:
         pending: list[int] = []
         last_live: list[frozenset[int]] = []
 
-        def ready(plans: dict[int, NeighbourPlan], live: set[int]) -> bool:
+        def ready(plans: dict[int, NeighbourPlan], live: set[int]) -> bool | int:
             if not last_live or last_live[0] != live:
                 last_live[:] = [frozenset(live)]
                 pending[:] = sorted(live, reverse=True)
@@ -251,7 +251,7 @@ class Companion:
                 if p is not None and p.time_s >= min_t:
                     behind.pop(u, None)
                 elif u not in behind or (p is not None and p.time_s > behind[u]):
-                    return False
+                    return u  # checked again when u's plan comes (SwarmBus.wait_for_plans)
                 pending.pop()
             return True
 

@@ -161,6 +161,8 @@ class SwarmBus:
         self._cut: set[int] = set()
         """Peers whose link the fault layer cut: their plans and token are not seen."""
         self._commands: list[tuple[str, bytes]] = []
+        self._wake_on: int | None = None
+        """The aircraft whose plan the waiting check needs next (None: wake on every plan)."""
         self.session = zenoh.open(make_config(mode, connect, listen, config_file))
         self._pub = _declare_plan_publisher(self.session, plan_key(swarm, uav_id))
         self._status_pub = self.session.declare_publisher(status_key(swarm, uav_id))
@@ -211,7 +213,10 @@ class SwarmBus:
                         bisect.insort_right(hist, plan, key=_time_of)
                     if len(hist) > HISTORY:
                         del hist[0]
-                self._cond.notify_all()
+                # Wake the waiter only for the plan its check waits on (wait_for_plans): the
+                # other N - 2 arrivals of a step would each cost a thread switch for nothing.
+                if self._wake_on is None or self._wake_on == uav:
+                    self._cond.notify_all()
         if self._on_plan_hook is not None and not mine:
             self._on_plan_hook(plan)
 
@@ -297,31 +302,46 @@ class SwarmBus:
         return out
 
     def wait_for_plans(self, min_time_s: float, timeout_s: float,
-                       ready: Callable[[dict[int, NeighbourPlan], set[int]], bool] | None = None
-                       ) -> bool:
+                       ready: Callable[[dict[int, NeighbourPlan], set[int]], bool | int] | None
+                       = None) -> bool:
         """Block until every live neighbour's plan is at least ``min_time_s`` old-stamped.
 
         This is what makes a swarm run deterministic in lockstep: each companion plans with the
         same neighbour data whatever the scheduling. A neighbour that died drops its token and is
         not waited for; one that is alive but late makes this return False after ``timeout_s``
         (wall time) and the caller plans with the stale data, more carefully.
+
+        ``ready(plans, live)`` replaces the check: True when done; False to be checked again
+        at every plan's arrival; or the id of the aircraft whose plan it waits on, to be checked
+        again only when that one's plan arrives (a token coming or going, a link cut and
+        :meth:`interrupt` always wake it, and it is checked every 0.1 s whatever happens).
         """
 
-        def done() -> bool:
+        def done() -> bool | int:
             live = self._alive - self._cut - {self.uav_id}
             if ready is not None:
                 return ready(self._plans, live)
-            return all(u in self._plans and self._plans[u].time_s >= min_time_s for u in live)
+            for u in sorted(live):
+                p = self._plans.get(u)
+                if p is None or p.time_s < min_time_s:
+                    return u
+            return True
 
         # Short waits, so a SIGTERM (interrupt()) ends the wait at once, not after timeout_s.
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while not done():
-                left = deadline - time.monotonic()
-                if self._interrupted or left <= 0.0:
-                    return False
-                self._cond.wait(min(left, 0.1))
-            return True
+            try:
+                while True:
+                    r = done()
+                    if r is True:
+                        return True
+                    self._wake_on = None if r is False else int(r)
+                    left = deadline - time.monotonic()
+                    if self._interrupted or left <= 0.0:
+                        return False
+                    self._cond.wait(min(left, 0.1))
+            finally:
+                self._wake_on = None
 
     def interrupt(self) -> None:
         """End any wait_for_plans now and from now on (the process is stopping).

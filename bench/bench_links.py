@@ -266,8 +266,18 @@ def receive_cpu(n: int, rate_hz: float, duration_s: float, port: int) -> dict[st
                     marks[0] = (time.process_time(), bus.stats.received)
                 # The companion's kind of predicate (the publishers hold no liveliness
                 # token); the first step waits out the publishers' start.
-                def ready(p: dict[int, Any], live: set[int], k: int = k) -> bool:
-                    return all(u in p and p[u].time_s >= k for u in others)
+                # The first neighbour not heard yet, from where the last check stopped, as the
+                # companion's pending stack does.
+                idx = [0]
+
+                def ready(p: dict[int, Any], live: set[int], k: int = k,
+                          idx: list[int] = idx) -> bool | int:
+                    while idx[0] < len(others):
+                        u = others[idx[0]]
+                        if u not in p or p[u].time_s < k:
+                            return u
+                        idx[0] += 1
+                    return True
 
                 if not bus.wait_for_plans(float(k), 5.0 if k > 1 else 60.0, ready):
                     timeouts += 1
