@@ -208,7 +208,7 @@ class DmpcPlanner:
         self.window.popleft()
         self.steps += 1
         u = res.applied_u
-        x_ok = bool(np.isfinite(x).all())
+        x_ok = math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())
         pos = (float(x[0]), float(x[2])) if x_ok else (math.nan, math.nan)
         vel = (float(x[1]), float(x[3])) if x_ok else (math.nan, math.nan)
         plan = self.gen.plan(t_s, t_s + self.N * self.tau,
@@ -231,7 +231,7 @@ class DmpcPlanner:
             position_ne_m=_finite2(pos), velocity_ne_m_s=_finite2(vel),
             reference_point_ne_m=(float(z[0][0]), float(z[0][1])),
             new_point_ne_m=(float(wp.point[0]), float(wp.point[1])),
-            planned_ne_m=tuple(map(tuple, res.x_hat[:, (0, 2)].tolist())),
+            planned_ne_m=tuple(map(tuple, res.x_hat[:, ::2].tolist())),  # (x, y) of [x vx y vy]
             accel_cmd_ne_m_s2=(float(u[0]), float(u[1])),
             tube_extent_m=self.tube_extent_m, delta_m=self.delta_m,
             waypoint_status=wp.status.name, mpc_status=res.status.name,
