@@ -155,6 +155,7 @@ class Launcher:
         """(simulated s, CPU per process) sampled half-way through ``duration_s``: the second
         half's CPU is free of start-up and warm-up (first solves, caches)."""
         self._mem_next = 0.0
+        self._cpu_next = 0.0
 
     def _start(self, name: str, argv: list[str]) -> Proc:
         logs = self.out / "logs"
@@ -438,11 +439,16 @@ class Launcher:
                 if any(w.poll() for w in worlds):
                     break  # a world failed: the others would wait for its aircraft
                 time.sleep(0.2)
-                self._sample_cpu()
+                # Every second: reading /proc for 200 processes five times a second cost this
+                # process more CPU than the recorder (and the swarm shares the cores with it).
+                if time.monotonic() >= self._cpu_next:
+                    self._cpu_next = time.monotonic() + 1.0
+                    self._sample_cpu()
                 mon.poll()
                 t_sim = max((a.time_s for a in mon.aircraft.values()), default=0.0)
                 if (self.cpu_mid is None and self.duration_s
                         and t_sim >= self.duration_s / 2):
+                    self._sample_cpu()  # fresh: the figure pairs it with this t_sim
                     self.cpu_mid = (t_sim, dict(self.cpu_s))
                 wall = time.monotonic() - t0
                 modes = " ".join(f"{k - 1}:{a.mode}{'*' if a.armed else ''}"
@@ -472,10 +478,11 @@ class Launcher:
                     world.kill()
 
     def _sample_cpu(self, memory: bool = False) -> None:
-        # Memory only every few seconds: smaps_rollup walks the page tables of 200 processes.
+        # Memory only every 30 s (and at the end, _shutdown): smaps_rollup walks the page tables
+        # of 200 processes (~5 ms each), and VmHWM is a peak whenever it is read.
         memory = memory or time.monotonic() >= self._mem_next
         if memory:
-            self._mem_next = time.monotonic() + 5.0
+            self._mem_next = time.monotonic() + 30.0
         for p in self.procs:
             if p.popen.poll() is None:
                 c = _cpu_s(p.popen.pid)

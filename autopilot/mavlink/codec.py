@@ -7,6 +7,7 @@ counted in :class:`LinkStats` and skipped, so one noisy peer cannot stop the wor
 from __future__ import annotations
 
 import math
+from collections.abc import Container
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -163,11 +164,15 @@ class MavlinkCodec:
             out.append(msg)
         return out
 
-    def frames(self, data: bytes, hil: bool = False) -> list[Any]:
+    def frames(self, data: bytes, hil: bool = False,
+               only: Container[int] | None = None) -> list[Any]:
         """Split bytes into verified pymavlink messages (adapter-internal).
 
         ``hil``: parse unsigned HIL frames with :mod:`autopilot.mavlink.hil_wire` (objects with
         the same field attributes and ``get_type``, not pymavlink messages), for :meth:`decode`.
+
+        ``only``: the message ids wanted; a well-formed frame of any other id (its CRC checked,
+        ~1 us, where pymavlink's decode costs ~20) is dropped and counted in ``ignored``.
 
         Unlike pymavlink's own parser, a frame that fails its CRC costs only its first byte: the
         scan restarts one byte later, so a valid frame that follows garbage (whose stray 0xFD
@@ -194,6 +199,10 @@ class MavlinkCodec:
                 need = 8 + buf[1]
             if len(buf) < need:
                 break
+            if only is not None and self.signing is None and _skippable(buf, need, only):
+                self.stats.ignored += 1
+                del buf[:need]
+                continue
             if hil and self.signing is None:
                 f = hil_wire.parse(buf)
                 if f is hil_wire.BAD:
@@ -233,7 +242,7 @@ class MavlinkCodec:
         del self._buf[:1]
         return self.decode(b"")
 
-    def flush_frames(self) -> list[Any]:
+    def flush_frames(self, only: Container[int] | None = None) -> list[Any]:
         """End of a datagram: give up the partial frame and return the frames behind it.
 
         For datagram links (UDP), where a frame never spans two datagrams: a stray start byte
@@ -244,7 +253,7 @@ class MavlinkCodec:
         while self._buf:
             self.stats.bad_frames += 1
             del self._buf[:1]
-            out += self.frames(b"")
+            out += self.frames(b"", only=only)
         return out
 
     def _convert(self, kind: str, f: Any) -> Decoded | None:
@@ -331,6 +340,29 @@ def frame_msgid(frame: bytes) -> int:
     if len(frame) >= 6 and frame[0] == 0xFE:
         return frame[5]
     return -1
+
+
+def _skippable(buf: bytearray, need: int, only: Container[int]) -> bool:
+    """Whether the whole frame at the start of ``buf`` (``need`` bytes) is of a known id not in
+    ``only`` and its CRC holds (a frame failing it goes on to the normal path: counted bad)."""
+    mid = frame_msgid(buf)
+    if mid < 0 or mid in only:
+        return False
+    cls = mavlink2.mavlink_map.get(mid)
+    if cls is None:
+        return False
+    if buf[0] == 0xFD:
+        end = 10 + buf[1]
+    else:
+        end = 6 + buf[1]
+    if end + 2 > need:
+        return False
+    mv = memoryview(buf)
+    try:
+        crc = hil_wire.frame_crc(mv[1:end], bytes([cls.crc_extra]))
+    finally:
+        mv.release()
+    return bool(crc == buf[end] | buf[end + 1] << 8)
 
 
 def _find_magic(buf: bytearray) -> int:

@@ -24,6 +24,12 @@ from fastcrc import crc16
 from pymavlink.dialects.v20 import common as mavlink2
 
 _mcrf4xx = crc16.mcrf4xx
+
+
+def frame_crc(body: bytes | memoryview, crc_extra: bytes) -> int:
+    """MAVLink's X.25 CRC of a frame's bytes after the start byte, then its message's
+    CRC_EXTRA (one byte), as the frame's last two bytes carry it (little-endian)."""
+    return int(_mcrf4xx(crc_extra, _mcrf4xx(body)))
 _HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid 24 bit
 
 

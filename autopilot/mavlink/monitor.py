@@ -16,6 +16,11 @@ from autopilot.mavlink.codec import MavlinkCodec
 
 GCS_SYSID = 255
 GCS_COMPID = 190
+WANTED = frozenset((mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                    mavlink2.MAVLINK_MSG_ID_VFR_HUD, mavlink2.MAVLINK_MSG_ID_STATUSTEXT))
+"""What :meth:`SwarmMonitor._on` reads; the rest of the telemetry (the autopilots send it all,
+~46 frames a second each) is CRC-checked and counted, not decoded: decoding it cost
+``aeroswarm run`` more CPU than some of the swarm's processes."""
 
 
 @dataclass
@@ -32,6 +37,7 @@ class AircraftStatus:
     airspeed_m_s: float = float("nan")
     heartbeats: int = 0
     frames: int = 0
+    """Frames of the :data:`WANTED` kinds received."""
     statustext: list[str] = field(default_factory=list)
 
 
@@ -57,7 +63,7 @@ class SwarmMonitor:
                 return
             except OSError:
                 return
-            for m in self.codec.frames(data) + self.codec.flush_frames():
+            for m in self.codec.frames(data, only=WANTED) + self.codec.flush_frames(WANTED):
                 self._on(m, addr)
             self.bad_frames = self.codec.stats.bad_frames
 

@@ -100,3 +100,31 @@ def test_truth_beyond_int16_is_saturated_not_raised():
     m = mavlink2.MAVLink(None).decode(bytearray(codec.encode(hard)))
     assert (m.xacc, m.yacc, m.zacc) == (32767, -32768, 32767)
     assert (m.vx, m.vy, m.vz) == (32767, -32768, 0)
+
+
+def test_frames_only_decodes_the_wanted_ids_and_counts_the_rest() -> None:
+    """``MavlinkCodec.frames(only=...)`` (the run's SwarmMonitor): unwanted frames are checked
+    and counted as ignored, not decoded; one failing its CRC is still counted bad; the wanted
+    ones come out in order, as without the filter."""
+    mav = mavlink2.MAVLink(None, 3, 1)
+    hb = mav.heartbeat_encode(1, 3, 0, 0, 0).pack(mav)
+    att = mav.attitude_encode(1, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(mav)
+    gpi = mav.global_position_int_encode(5, 1, 2, 3, 4, 0, 0, 0, 0).pack(mav)
+    bad = bytearray(mav.attitude_encode(2, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(mav))
+    bad[12] ^= 0xFF  # a payload byte: the CRC no longer holds
+    data = hb + att + bytes(bad) + gpi + att
+    want = frozenset((mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+                      mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT))
+
+    c = MavlinkCodec(255, 190)
+    out = c.frames(data, only=want) + c.flush_frames(want)
+    assert [m.get_type() for m in out] == ["HEARTBEAT", "GLOBAL_POSITION_INT"]
+    assert out[1].lat == 1 and out[1].relative_alt == 4
+    assert c.stats.ignored == 2  # the two good ATTITUDE frames
+    assert c.stats.bad_frames >= 1  # the damaged one, as without the filter
+
+    plain = MavlinkCodec(255, 190)
+    everything = plain.frames(data) + plain.flush_frames()
+    assert [m.get_type() for m in everything] == ["HEARTBEAT", "ATTITUDE", "GLOBAL_POSITION_INT",
+                                                   "ATTITUDE"]
+    assert plain.stats.bad_frames == c.stats.bad_frames
