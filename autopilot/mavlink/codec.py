@@ -333,7 +333,7 @@ def _truth_from_hil_state(f: Any) -> TruthState:
     )
 
 
-def frame_msgid(frame: bytes) -> int:
+def frame_msgid(frame: bytes | bytearray) -> int:
     """The message id of one whole MAVLink 1 or 2 frame (-1 if it is not one)."""
     if len(frame) >= 10 and frame[0] == 0xFD:
         return frame[7] | frame[8] << 8 | frame[9] << 16
