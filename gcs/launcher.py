@@ -434,6 +434,7 @@ class Launcher:
             task = progress.add_task(self.sc.name, total=self.sc.stop.max_time_s, info="")
         t0 = time.monotonic()
         last_print = 0.0
+        flying = False
         try:
             while any(w.poll() is None for w in worlds) and not self._stopping:
                 if any(w.poll() for w in worlds):
@@ -446,9 +447,14 @@ class Launcher:
                     self._sample_cpu()
                 mon.poll()
                 t_sim = max((a.time_s for a in mon.aircraft.values()), default=0.0)
+                if not flying and t_sim > 0.0:
+                    # Memory once the world flies (it ends the run and is gone by _shutdown's
+                    # sample), then every 30 s, at half time and at the end.
+                    flying = True
+                    self._sample_cpu(memory=True)
                 if (self.cpu_mid is None and self.duration_s
                         and t_sim >= self.duration_s / 2):
-                    self._sample_cpu()  # fresh: the figure pairs it with this t_sim
+                    self._sample_cpu(memory=True)  # fresh: the figure pairs it with this t_sim
                     self.cpu_mid = (t_sim, dict(self.cpu_s))
                 wall = time.monotonic() - t0
                 modes = " ".join(f"{k - 1}:{a.mode}{'*' if a.armed else ''}"
