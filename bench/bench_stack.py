@@ -211,7 +211,7 @@ def markdown(res: dict, prev: dict | None) -> str:
     for r in rows:
         p = p_by.get(r["uavs"])
         lines.append(f"| {r['uavs']} | {r.get('worlds', 1)} | {r['sim_s']:.0f} | "
-                     f"{r['world_wall_s']:.1f} | {pair(p and p['rtf'], r['rtf'])} | "
+                     f"{r['world_wall_s']:.1f} | {pair(p and p['rtf'], r['rtf'], '{:.2f}')} | "
                      f"{r['dmpc_step_p50_ms']:.2f} |")
     flight = all(r.get("cpu_flight_only") for r in rows)
     lines += ["", "Where the time goes: CPU seconds per process kind over the "
