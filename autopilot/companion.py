@@ -77,8 +77,8 @@ class Companion:
         self._last_cmd: tuple[float, float] | None = None
         self._last_hb_us = -1_000_000_000
         self._left_behind: dict[int, float] = {}
-        """Neighbours planned around as stale, with the time of their newest plan then."""
-        """Live neighbours not waited for, since their plans stopped (see _await_neighbours)."""
+        """Live neighbours not waited for, since their plans stopped, with the time of their
+        newest plan then (see _await_neighbours)."""
         self._capped: tuple[str, ...] = ()
         """Lost neighbours whose circle is held at DMPC_STALE_CAP_S (logged when it changes)."""
         self._off_plan = False

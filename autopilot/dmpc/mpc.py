@@ -305,14 +305,11 @@ class TubeMPC:
         self._W = W
         H = 2.0 * self._Ly.T @ W @ self._Ly
         self._H = 0.5 * (H + H.T)
-        # Y' W Y as diag(W) . Y^2 plus the terminal block's off-diagonal part (Q and R are
-        # diagonal, P is not): reading the 124 x 124 W, or its blocks one by one, costs more
-        # than the arithmetic.
+        # Y' W Y as diag(W) . Y^2 plus the terminal block's off-diagonal part: Q and R are
+        # diagonal (DMPCConfig.weights), P is not. Reading the 124 x 124 W, or its blocks one
+        # by one, costs more than the arithmetic.
         self._w_diag = np.ascontiguousarray(np.diag(W))
         self._p_off = self.tube.P - np.diag(np.diag(self.tube.P))
-        w_split = np.diag(self._w_diag)
-        w_split[n * NX:(n + 1) * NX, n * NX:(n + 1) * NX] += self._p_off
-        self._w_diag_only = bool(np.array_equal(W, w_split))
         nD, nV = (n + 1) * NX, n * NU
         ny = nD + nV
 
@@ -511,13 +508,8 @@ class TubeMPC:
             return None
         self._plan = (x_hat, u_hat)
         self._shifts = 0
-        if self._w_diag_only:
-            dn = D[n]
-            cost = float((Y * self._w_diag) @ Y) + float(dn @ (self._p_off @ dn))
-        else:  # W's blocks (Q per stage, P terminal, R per input)
-            Dn = D[:n]
-            cost = float(((Dn @ self.Q) * Dn).sum() + D[n] @ self.tube.P @ D[n]
-                         + ((V @ self.R) * V).sum())
+        dn = D[n]
+        cost = float((Y * self._w_diag) @ Y) + float(dn @ (self._p_off @ dn))
         return MPCResult(
             applied_u=u, x_hat0=x_hat[0].copy(), u_hat=u_hat, x_hat=x_hat,
             status=SolveStatus.OPTIMAL, solve_time_s=res.solve_time_s, fallback=False,

@@ -614,9 +614,8 @@ class _StepQP:
     def _rows(self, G: Sequence[tuple[float, float]], h: Sequence[float], k0: int
               ) -> list[tuple[float, float, float, int]]:
         r_b = self.r_b
-        hypot = math.hypot  # _binds, inlined: it runs for every row of every QP
         return [(g[0], g[1], hv, k0 + k) for k, (g, hv) in enumerate(zip(G, h, strict=True))
-                if not (hv >= 0.0 and hypot(g[0], g[1]) * r_b <= hv)]
+                if _binds(g, hv, r_b)]
 
     def prefix(self, G: Sequence[tuple[float, float]], h: Sequence[float]) -> _Prefix:
         """Rows shared by several QPs, for :meth:`solve`."""
@@ -710,11 +709,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     for nb in inp.neighbours:
         if nb.uav_id == inp.uav_id:
             continue
-        pp = nb.planned_point_ne_m
-        # One finite sum settles the usual plan; anything else gets the full check.
-        if not ((len(pp) == 2 and math.isfinite(pp[0] + pp[1] + nb.point_time_s + nb.radius_m
-                                                + nb.delta_m)
-                 or _finite(pp, nb.point_time_s, nb.radius_m, nb.delta_m))
+        if not (_finite(nb.planned_point_ne_m, nb.point_time_s, nb.radius_m, nb.delta_m)
                 and nb.radius_m >= 0 and nb.delta_m >= 0):
             notes.append(f"1a:uav{nb.uav_id}:nonfinite")
             continue
@@ -854,10 +849,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                                                           d_hi * math.sin(theta))
     rows_h = _Rows()
     for hz in hazards:
-        g, hv = _hazard_row(hz, cfg.uav_right_rule, own, cfg.d_min)  # floats already
-        rows_h.G.append(g)
-        rows_h.h.append(hv)
-        rows_h.labels.append(hz.label)
+        g, hv = _hazard_row(hz, cfg.uav_right_rule, own, cfg.d_min)
+        rows_h.add(g, hv, hz.label)
 
     # --- (1d)
     rows_z = _Rows()
@@ -1414,19 +1407,7 @@ def _max_turn_in(G: Sequence[tuple[float, float]], h: Sequence[float], theta: fl
     rows = list(zip(G, h, strict=True))
 
     def meets(a: float) -> bool:
-        u0, u1 = math.cos(a), math.sin(a)
-        lo, hi = 0.0, math.inf
-        for (g0, g1), hv in rows:
-            gu = g0 * u0 + g1 * u1
-            if gu > 1e-12:
-                if hv / gu < hi:
-                    hi = hv / gu
-            elif gu < -1e-12:
-                if hv / gu > lo:
-                    lo = hv / gu
-            elif hv < -1e-9:  # parallel to the row, which excludes the origin
-                return False
-        return hi < math.inf and lo <= hi + 1e-9
+        return _ray_interval(rows, math.cos(a), math.sin(a)) is not None
 
     straight = meets(theta + grid[n])
     best = psi
@@ -1464,16 +1445,21 @@ def _clearance(points: Array, hazards: Sequence[_Hazard], tier: int = 0) -> Arra
     return np.asarray(dist.min(axis=1), dtype=float)
 
 
-def _ray_interval(G: Array, h: Array, u: Array) -> tuple[float, float] | None:
-    """``[t_lo, t_hi]`` of ``t u`` (from the previous point) inside ``G w <= h``."""
-    gu = G @ u
+def _ray_interval(rows: Sequence[tuple[Sequence[float], float]], u0: float, u1: float
+                  ) -> tuple[float, float] | None:
+    """``[t_lo, t_hi]`` of ``t u`` (from the previous point) inside the rows ``g . w <= h``
+    (``(g, h)`` pairs), or None when the ray misses them. Plain floats: :func:`_max_turn_in`
+    tests ~10 rays a step."""
     lo, hi = 0.0, math.inf
-    for a, b in zip(gu, h, strict=True):
-        if a > 1e-12:
-            hi = min(hi, b / a)
-        elif a < -1e-12:
-            lo = max(lo, b / a)
-        elif b < -1e-9:
+    for (g0, g1), hv in rows:
+        gu = g0 * u0 + g1 * u1
+        if gu > 1e-12:
+            if hv / gu < hi:
+                hi = hv / gu
+        elif gu < -1e-12:
+            if hv / gu > lo:
+                lo = hv / gu
+        elif hv < -1e-9:  # parallel to the row, which excludes the origin
             return None
     if not math.isfinite(hi) or lo > hi + 1e-9:
         return None
@@ -1508,6 +1494,7 @@ def _fallback(
     is what may have made the QP infeasible; the aircraft's physics and separation come first.
     """
     Gb, hb = rows_b.arrays()
+    b_rows = list(zip(rows_b.G, rows_b.h, strict=True))  # for _ray_interval
     straight = d_hi * geo.unit(theta)  # a vertex of B (even chord count)
     if not hazards:
         return WaypointStatus.FALLBACK_CLEARANCE, straight
@@ -1536,7 +1523,7 @@ def _fallback(
     tol = 1e-6 * max(1.0, float(np.hypot(*nearest.centre)))
     sigma = -1.0 if cross > tol else 1.0
     u = geo.unit(theta + sigma * psi * (1.0 - 1e-9))
-    iv = _ray_interval(Gb, hb, u)
+    iv = _ray_interval(b_rows, float(u[0]), float(u[1]))
     if iv is not None:
         ts = np.linspace(iv[1], iv[0], 7)
         cand = ts[:, None] * u[None, :]
@@ -1556,7 +1543,7 @@ def _fallback(
     samples = [geo.region_vertices(Gb, hb)]
     for ang in np.linspace(theta - psi, theta + psi, 25):
         uu = geo.unit(float(ang))
-        iv = _ray_interval(Gb, hb, uu)
+        iv = _ray_interval(b_rows, float(uu[0]), float(uu[1]))
         if iv is not None:
             samples.append(np.linspace(iv[0], iv[1], 9)[:, None] * uu[None, :])
     S = np.vstack([s for s in samples if s.size] + [straight[None, :]])

@@ -24,13 +24,13 @@ from fastcrc import crc16
 from pymavlink.dialects.v20 import common as mavlink2
 
 _mcrf4xx = crc16.mcrf4xx
+_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid 24 bit
 
 
 def frame_crc(body: bytes | memoryview, crc_extra: bytes) -> int:
     """MAVLink's X.25 CRC of a frame's bytes after the start byte, then its message's
     CRC_EXTRA (one byte), as the frame's last two bytes carry it (little-endian)."""
     return int(_mcrf4xx(crc_extra, _mcrf4xx(body)))
-_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid 24 bit
 
 
 class _Spec:
@@ -84,7 +84,7 @@ def frame(spec: _Spec, seq: int, sysid: int, compid: int, args: tuple) -> bytes:
     head = _HEADER.pack(0xFD, len(payload), 0, 0, seq, sysid, compid, spec.msgid & 0xFFFF,
                         spec.msgid >> 16)
     body = head + payload
-    crc = _mcrf4xx(spec.crc_extra, _mcrf4xx(memoryview(body)[1:]))
+    crc = frame_crc(memoryview(body)[1:], spec.crc_extra)
     return body + crc.to_bytes(2, "little")
 
 
@@ -114,7 +114,7 @@ def parse(buf: bytearray) -> HilFrame | object | None:
         return None
     mv = memoryview(buf)
     try:
-        crc = _mcrf4xx(spec.crc_extra, _mcrf4xx(mv[1:10 + plen]))
+        crc = frame_crc(mv[1:10 + plen], spec.crc_extra)
         if crc != buf[10 + plen] | buf[11 + plen] << 8:
             return BAD
         values = spec.st.unpack(bytes(mv[10:10 + plen]) + spec.zeros[plen:])
