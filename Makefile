@@ -14,7 +14,17 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-setup: $(STAMP)
+# The control math (DMPC, estimator, inner loops) compiled with mypyc at install (setup.py,
+# autopilot/_native.py), and again in place when a source is newer than its build. Without a C
+# compiler it runs interpreted.
+NATIVE := $(VENV)/.native-stamp
+$(NATIVE): $(STAMP) setup.py autopilot/_native.py \
+	    $(wildcard autopilot/dmpc/*.py autopilot/control/*.py)
+	@$(PY) -c "import sys, autopilot._native as n; sys.exit(n.native_state().usable or n.pure_requested())" \
+	  && $(PY) setup.py -q build_ext --inplace || true
+	touch $@
+
+setup: $(STAMP) $(NATIVE)
 
 run: setup
 	$(VENV)/bin/aeroswarm run scenarios/paper.toml --out $(OUT)
@@ -59,4 +69,5 @@ fuzz: setup
 	done
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) runs build .pytest_cache .mypy_cache .ruff_cache .hypothesis
+	find autopilot -name '*.so' -delete

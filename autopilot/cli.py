@@ -347,8 +347,11 @@ def _run_companion(args: argparse.Namespace) -> int:
     if args.ready_file:
         Path(args.ready_file).touch()
     log = logging.getLogger("aeroswarm.companion")
-    log.info("companion %d: %s, autopilot udp %s:%d", i, "leader" if is_leader else "follower",
-             *link.addr)
+    from autopilot._native import mode
+
+    log.info("companion %d: %s, autopilot udp %s:%d, DMPC modules %s", i,
+             "leader" if is_leader else "follower", *link.addr,
+             "compiled (mypyc)" if mode() == "mypyc" else "interpreted")
     try:
         comp.run()
     finally:

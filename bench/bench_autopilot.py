@@ -6,7 +6,9 @@ joined by real MAVLink HIL bytes), armed and in LOITER from 300 m at 30 m/s, flo
 ``--seconds`` of simulated time (default 60). Every on_sensor call (120 Hz) is timed on its own,
 and so are the update_imu (every sample) and poll (every inner tick, 60 Hz) calls it makes; the
 timer overhead is subtracted. The figures are the mean and the median (robust to a loaded
-machine), in microseconds per call.
+machine), in microseconds per call. A compiled Estimator (autopilot/_native.py; the default
+where a C compiler is found) cannot be wrapped: update_imu then shows no calls, and
+``AEROSWARM_PURE=1`` times the interpreted one.
 
     .venv/bin/python bench/bench_autopilot.py [--seconds S] [--estimator FILE] [--server FILE]
                                               [--json]
@@ -82,8 +84,11 @@ def run(seconds: float = 60.0, estimator_file: str | None = None,
     on_sensor_ns: list[int] = []
     imu_ns: list[int] = []
     poll_ns: list[int] = []
-    ap.estimator.update_imu = _timed(  # type: ignore[method-assign]
-        ap.estimator.update_imu, imu_ns, overhead)
+    try:
+        ap.estimator.update_imu = _timed(  # type: ignore[method-assign]
+            ap.estimator.update_imu, imu_ns, overhead)
+    except AttributeError:
+        pass  # a compiled Estimator (autopilot/_native.py) takes no wrapper: not timed alone
     ap.server.poll = _timed(ap.server.poll, poll_ns, overhead)  # type: ignore[method-assign]
     ap.on_sensor = _timed(ap.on_sensor, on_sensor_ns, overhead)  # type: ignore[method-assign]
     try:

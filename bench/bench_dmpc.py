@@ -3,12 +3,17 @@ and swarm size, and the tube QP's solution error against a high-accuracy referen
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
 
+from autopilot import _native
 from autopilot.dmpc.mpc import DMPCConfig, TubeMPC
 from autopilot.dmpc.planner import DmpcPlanner
 from autopilot.dmpc.qp import SOLVER_NAMES, make_solver
@@ -78,7 +83,21 @@ def swarm_steps(n_uav: int, horizon: int, solver: str, steps: int,
     return {"uavs": n_uav, "N": horizon, "solver": solver, "wp_solver": wp_solver,
             "steps": steps * n_uav, "median_us": statistics.median(times) * 1e6,
             "p99_us": _pct(times, 99) * 1e6, "max_us": max(times) * 1e6, "fallbacks": fb,
-            "near_mean": near / max(1, len(times)), "spacing_m": spacing_m}
+            "near_mean": near / max(1, len(times)), "spacing_m": spacing_m,
+            "build": _native.mode()}
+
+
+def interpreted_steps(steps: int) -> dict[str, object]:
+    """:func:`swarm_steps` (5 aircraft, N = 20, defaults) with the DMPC modules interpreted
+    (``AEROSWARM_PURE=1``, autopilot/_native.py), in a process of its own: the build is chosen
+    at import."""
+    env = dict(os.environ, **{_native.PURE_ENV: "1"})
+    here = os.path.dirname(os.path.abspath(__file__))
+    code = (f"import sys, json; sys.path.insert(0, {here!r}); import autopilot, bench_dmpc; "
+            f"print(json.dumps(bench_dmpc.swarm_steps(5, 20, 'daqp', {steps})))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=600)
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
 def solution_error(horizon: int = 20, trials: int = 30) -> list[dict[str, float]]:
@@ -127,8 +146,10 @@ def run(quick: bool = False) -> dict[str, object]:
     by_size = [swarm_steps(n, 20, "daqp", max(10, steps // (n // 5))) for n in (5, 20, 100)]
     # The same 100 aircraft four times as far apart: fewer inside the cut-off, cheaper steps.
     by_size.append(swarm_steps(100, 20, "daqp", max(10, steps // 20), spacing_m=1000.0))
+    # The default build (compiled where a C compiler was found) against the interpreted one.
+    by_build = [swarm_steps(5, 20, "daqp", steps), interpreted_steps(steps)]
     return {"by_solver": by_solver, "by_horizon": by_n, "by_swarm": by_size,
-            "solution_error": solution_error()}
+            "by_build": by_build, "solution_error": solution_error()}
 
 
 def markdown(res: dict, prev: dict | None) -> str:
@@ -150,18 +171,24 @@ def markdown(res: dict, prev: dict | None) -> str:
              "swarm's size. Runs before the waypoint solver column existed used daqp for it "
              "with the tube's daqp and proxsuite otherwise, timed wall-clock (perf_counter), "
              "and gave the aircraft of the 20 and 100 swarms other than 0 no goal (fallbacks "
-             "every step).",
+             "every step). `build`: `mypyc` when the DMPC modules ran compiled "
+             "(autopilot/_native.py, the default wherever a C compiler is found), `pure` when "
+             "interpreted (`AEROSWARM_PURE=1`); the runs before session 5 were all interpreted.",
              "", "| section | aircraft | spacing m | N | tube solver | waypoint solver | near | "
-             "median us | p99 us | fallbacks |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for section in ("by_solver", "by_horizon", "by_swarm"):
-        for r in res[section]:
+             "build | median us | p99 us | fallbacks |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for section in ("by_solver", "by_horizon", "by_swarm", "by_build"):
+        for r in res.get(section, []):
             p = prev_of(section, (r["uavs"], r["N"], r["solver"], r.get("spacing_m", 250.0)))
+            if section == "by_build":  # old (interpreted) -> new, per build
+                p = next((q for q in (prev or {}).get("by_solver", [])
+                          if r.get("build") == "pure" and q["solver"] == "daqp"
+                          and q.get("wp_solver") == r.get("wp_solver")), None)
             near = f"{r['near_mean']:.1f}" if "near_mean" in r else "-"
             lines.append(f"| {section} | {r['uavs']} | {r.get('spacing_m', 250.0):.0f} | "
                          f"{r['N']} | {r['solver']} | "
                          f"{r.get('wp_solver', '-')} | "
-                         f"{near} | "
+                         f"{near} | {r.get('build', 'pure')} | "
                          f"{pair(p and p['median_us'], r['median_us'], '{:.0f}')} | "
                          f"{pair(p and p['p99_us'], r['p99_us'], '{:.0f}')} | {r['fallbacks']} |")
     lines += ["", "Tube QP alone (N = 20, 30 problems), error against proxsuite at 1e-10:", "",

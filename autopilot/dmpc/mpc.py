@@ -400,6 +400,8 @@ class TubeMPC:
                                                    .reshape(n, NU))))
         self._M = np.ascontiguousarray(np.column_stack(cols))
         self._ny, self._nf = ny, self._H.shape[0]
+        self._F: FloatArray | None = None
+        """``_M`` composed with the reference layer's map (:meth:`bind_reference`)."""
         # Read-only: the solver keeps its factorisation while it is handed the same objects.
         for a in (self._H, self._Acon):
             a.setflags(write=False)
@@ -444,10 +446,29 @@ class TubeMPC:
             + self._Sm @ dm
         return yoff, f, const
 
+    def bind_reference(self, window_map: FloatArray) -> None:
+        """Fold the reference layer's linear map into the step's product.
+
+        ``window_map`` (``StateReference.window_map``) gives ``[vec x~(t..t+N); vec
+        u~(t..t+N-1); ...] = window_map @ s`` for the layer's input ``s``. A step given that
+        ``s`` (``step(..., source=s)``) then makes its QP data as ``F @ [x; s]`` with ``F = M
+        [I, 0; 0, window_map]`` built here once: 354 x 52 numbers in place of 354 x 128 at
+        N = 20, the step's largest matrix (which a swarm's many processes keep evicting from
+        the cache). The same data up to rounding."""
+        n = self.N
+        nr = (n + 1) * NX + n * NU
+        wm = np.asarray(window_map, dtype=float)
+        if wm.ndim != 2 or wm.shape[0] < nr:
+            raise ValueError(f"want a window map with at least {nr} rows, got {wm.shape}")
+        self._F = np.ascontiguousarray(np.hstack([self._M[:, :NX], self._M[:, NX:] @ wm[:nr]]))
+
     def _problem(
-        self, x: FloatArray, xr: FloatArray, ur: FloatArray
+        self, x: FloatArray, xr: FloatArray, ur: FloatArray, source: FloatArray | None = None
     ) -> tuple[QPProblem, FloatArray]:
-        y = self._M @ np.concatenate([x, xr.reshape(-1), ur.reshape(-1)])
+        if source is not None and self._F is not None:
+            y = self._F @ np.concatenate((x, source))
+        else:
+            y = self._M @ np.concatenate([x, xr.reshape(-1), ur.reshape(-1)])
         ny, nf = self._ny, self._nf
         const = y[ny + nf:]
         prob = QPProblem(H=self._H, f=y[ny:ny + nf], A=self._Acon, lo=self._lo0 - const,
@@ -455,7 +476,8 @@ class TubeMPC:
         return prob, y[:ny]
 
     def step(
-        self, x_measured: ArrayLike, x_ref_window: ArrayLike, u_ref_window: ArrayLike
+        self, x_measured: ArrayLike, x_ref_window: ArrayLike, u_ref_window: ArrayLike,
+        source: FloatArray | None = None,
     ) -> MPCResult:
         """One outer step: solve (15), apply (19); on any failure fall back, never raise.
 
@@ -467,6 +489,10 @@ class TubeMPC:
             x~(t..t+N), (N+1, 4), from the reference layer.
         u_ref_window : array_like
             u~(t..t+N-1), (N, 2).
+        source : ndarray, optional
+            The reference layer's input the window was made from
+            (``ReferenceWindow.source``), for the product of :meth:`bind_reference`; it
+            must be the one that gave ``x_ref_window`` and ``u_ref_window``.
 
         Returns
         -------
@@ -479,7 +505,7 @@ class TubeMPC:
         # a non-finite sum is looked at element by element (finite values whose sum overflows).
         if math.isfinite(float(x.sum()) + float(xr.sum()) + float(ur.sum())) or (
                 np.isfinite(x).all() and np.isfinite(xr).all() and np.isfinite(ur).all()):
-            prob, yoff = self._problem(x, xr, ur)
+            prob, yoff = self._problem(x, xr, ur, source)
             res = self.solver.solve(prob)
         else:
             res = QPResult(SolveStatus.FAILED, None, None, 0.0, None, (), self.solver.name,

@@ -91,6 +91,8 @@ class DmpcPlanner:
         self.gen.z_prev2 = self.window[-2].copy() if self.N > 1 else z0 - step_len * u
         x_ref0 = np.array([z0[0], step_len / self.tau * u[0], z0[1], step_len / self.tau * u[1]])
         self.sref = StateReference(self.mpc.model, self.cfg.reference, x_ref0, n=self.N)
+        # The MPC's QP data straight from the reference layer's input (one smaller product).
+        self.mpc.bind_reference(self.sref.window_map(self.N))
         self._clock = clock
         self.steps = 0
         self.reinit_m = float(v["DMPC_REINIT_M"])
@@ -204,7 +206,7 @@ class DmpcPlanner:
         self.window.append(self.gen.z_prev.copy())
         z = np.array(self.window)
         ref = self.sref.step(z)
-        res = self.mpc.step(x, ref.x, ref.u)
+        res = self.mpc.step(x, ref.x, ref.u, ref.source)
         self.window.popleft()
         self.steps += 1
         u = res.applied_u

@@ -668,6 +668,113 @@ def _solve_qp(
 # The step
 
 
+class _Stages:
+    """The waypoint QP (1) of one step under each relaxation stage of :func:`waypoint_step`:
+    the turn look-ahead's slices (cached by stage kind), the velocity-obstacle rows, the soft
+    look-ahead. A class rather than closures of waypoint_step: compiled (autopilot/_native.py),
+    a closure and its environment refer to each other, and every step left such a cycle for the
+    garbage collector to find (~5 % of the step)."""
+
+    def __init__(self, cfg: WaypointConfig, sq: _StepQP, solver: QPSolver,
+                 cost_c: tuple[float, float, float, float, float], qp_time: list[float],
+                 soft_weight: float, has_obs: bool,
+                 look_edges: list[tuple[tuple[float, float], float, str, float]],
+                 e_edges: list[tuple[Array | tuple[float, float], float, str]], full: _Rows,
+                 rows_look: _Rows, theta: float, psi_look: float, r_turn: float,
+                 d_hi: float) -> None:
+        self.cfg, self.sq, self.solver, self.qp_time = cfg, sq, solver, qp_time
+        self.P, self.q = sq.P, sq.q
+        self.c = cost_c
+        self.soft_weight, self.has_obs = soft_weight, has_obs
+        self.look_edges, self.e_edges, self.full, self.rows_look = (look_edges, e_edges, full,
+                                                                    rows_look)
+        self.theta, self.psi_look, self.r_turn, self.d_hi = theta, psi_look, r_turn, d_hi
+        # Slices by (look_obs, look_e), with whether none of their look-ahead rows can bind.
+        self.slice_cache: dict[tuple[bool, bool], tuple[list[_Rows], bool]] = {}
+        # The soft look-ahead QP has a slack, three unknowns: a general back end for it (made
+        # when first needed: most steps never get there).
+        self.soft_solvers: list[QPSolver] = []
+
+    def cost(self, w: Array) -> float:
+        """The cost of (2)/(3) at ``w`` (``c = (p00, p01, p11, q0, q1)``)."""
+        p00, p01, p11, q0, q1 = self.c
+        w0, w1 = w.tolist()
+        return 0.5 * (p00 * w0 * w0 + 2.0 * p01 * w0 * w1 + p11 * w1 * w1) + q0 * w0 + q1 * w1
+
+    def solve(
+        self, rows: _Rows, look_obs: bool, look_e: bool, look_vo: bool, soft: bool = False
+    ) -> tuple[Array, _Rows] | None:
+        """The stage's QP over ``rows``, with the look-ahead rows it asks for: ``(w, the rows
+        that count)``, or None when infeasible."""
+        rows_ = rows
+        if look_vo:
+            rr0 = _Rows()
+            rr0.extend(rows)
+            rr0.extend(self.rows_look)
+            rows = rr0
+        # (1e)'s look-ahead goes with (1e)'s rows: only the stages with every row have them.
+        look_e = look_e and bool(self.e_edges) and rows_ is self.full
+        pre = self.sq.prefix(rows.G, rows.h)
+        if not ((look_obs and self.has_obs) or look_e):
+            w = self.sq.solve(pre)
+            return None if w is None else (w, rows)
+        # Turn look-ahead: one QP per direction slice of B, obstacle edges pushed out by the
+        # turn room from the slice's worst heading; keep the cheapest.
+        key = (look_obs, look_e)
+        if key not in self.slice_cache:
+            sl_ = _slice_rows(self.theta, self.psi_look, max(1, self.cfg.turn_slices),
+                              self.r_turn, self.look_edges if look_obs else [],
+                              self.e_edges if look_e else [], self.d_hi)
+            self.slice_cache[key] = (sl_, not any(
+                _binds(g, hv, self.d_hi) for ex in sl_
+                for g, hv in zip(ex.G[2:], ex.h[2:], strict=True)))
+        slices, idle = self.slice_cache[key]
+        if idle:
+            # No look-ahead row can bind anywhere in B (every hazard is far): the slices only
+            # split B's directions, and the cheapest of k QPs over the pieces is the one QP
+            # over their union, the sector between the outer direction rows. (A soft slice
+            # would find zero slack: the same point.)
+            both = _Rows()
+            both.extend(rows)
+            last, first = slices[-1], slices[0]
+            both.add(last.G[0], 0.0, last.labels[0])
+            both.add(first.G[1], 0.0, first.labels[1])
+            w = self.sq.solve(pre, both.G[-2:], both.h[-2:])
+            return None if w is None else (w, both)
+        # The cheapest slice: (cost, w, its rows, how many of them count: a soft slice keeps
+        # only its two direction rows hard). Its rows are joined once, at the end.
+        best: tuple[float, Array, _Rows, int] | None = None
+        for extra in slices:
+            if soft and len(extra.labels) > 2:
+                # The look-ahead rows (not the slice's two direction rows) with one slack,
+                # heavily penalised: the turn that comes closest to having the room.
+                if not self.soft_solvers:
+                    self.soft_solvers.append(make_solver("daqp") if self.cfg.solver == PLANAR
+                                             else self.solver)
+                got_s = _solve_soft(self.P, self.q, rows, extra, self.soft_solvers[0],
+                                    self.qp_time, self.soft_weight, self.d_hi)
+                if got_s is not None:
+                    w, sl = got_s
+                    c_ = self.cost(w) + 0.5 * self.soft_weight * sl * sl
+                    if best is None or c_ < best[0] - 1e-9:
+                        best = (c_, w, extra, 2)
+                continue
+            w = self.sq.solve(pre, extra.G, extra.h)
+            if w is not None:
+                c_ = self.cost(w)
+                if best is None or c_ < best[0] - 1e-9:
+                    best = (c_, w, extra, len(extra.labels))
+        if best is None:
+            return None
+        _, w, extra, k = best
+        rr = _Rows()
+        rr.extend(rows)
+        rr.G += extra.G[:k]
+        rr.h += extra.h[:k]
+        rr.labels += extra.labels[:k]
+        return w, rr
+
+
 def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     """Compute ``z~(t+N)`` by the QP (1) with the relaxations and fallbacks above. Never raises.
 
@@ -919,10 +1026,6 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     q0, q1 = (-2.0 * t0_ * gx, -2.0 * t1_ * gy) if have_target else (0.0, 0.0)
     q = np.array([q0, q1])
 
-    def cost(w: Array) -> float:
-        w0, w1 = w.tolist()
-        return 0.5 * (p00 * w0 * w0 + 2.0 * p01 * w0 * w1 + p11 * w1 * w1) + q0 * w0 + q1 * w1
-
     soft_weight = 1e5 * (cfg.gamma + max(cfg.t_gain))
 
     base = _Rows()
@@ -963,10 +1066,6 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
 
     # A fresh (stateless to the caller) back end per step: the rows change every step anyway.
     solver = make_solver(cfg.solver)
-    # The soft look-ahead QP has a slack, three unknowns: a general back end for it (made
-    # when first needed: most steps never get there).
-    soft_solvers: list[QPSolver] = []
-
     sq = _StepQP(P, q, solver, qp_time, d_hi)
 
     has_obs = any(hz.is_obstacle for hz in hazards)
@@ -980,76 +1079,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         for nx, ny, c in (_obstacle_edge(hz),)
     ]
 
-    # Slices by (look_obs, look_e), with whether none of their look-ahead rows can bind.
-    slice_cache: dict[tuple[bool, bool], tuple[list[_Rows], bool]] = {}
-
-    def solve(
-        rows: _Rows, look_obs: bool, look_e: bool, look_vo: bool, soft: bool = False
-    ) -> tuple[Array, _Rows] | None:
-        rows_ = rows
-        if look_vo:
-            rr0 = _Rows()
-            rr0.extend(rows)
-            rr0.extend(rows_look)
-            rows = rr0
-        # (1e)'s look-ahead goes with (1e)'s rows: only the stages with every row have them.
-        look_e = look_e and bool(e_edges) and rows_ is full
-        pre = sq.prefix(rows.G, rows.h)
-        if not ((look_obs and has_obs) or look_e):
-            w = sq.solve(pre)
-            return None if w is None else (w, rows)
-        # Turn look-ahead: one QP per direction slice of B, obstacle edges pushed out by the
-        # turn room from the slice's worst heading; keep the cheapest.
-        key = (look_obs, look_e)
-        if key not in slice_cache:
-            sl_ = _slice_rows(theta, psi_look, max(1, cfg.turn_slices), r_turn,
-                              look_edges if look_obs else [], e_edges if look_e else [], d_hi)
-            slice_cache[key] = (sl_, not any(_binds(g, hv, d_hi) for ex in sl_
-                                             for g, hv in zip(ex.G[2:], ex.h[2:], strict=True)))
-        slices, idle = slice_cache[key]
-        if idle:
-            # No look-ahead row can bind anywhere in B (every hazard is far): the slices only
-            # split B's directions, and the cheapest of k QPs over the pieces is the one QP
-            # over their union, the sector between the outer direction rows. (A soft slice
-            # would find zero slack: the same point.)
-            both = _Rows()
-            both.extend(rows)
-            last, first = slices[-1], slices[0]
-            both.add(last.G[0], 0.0, last.labels[0])
-            both.add(first.G[1], 0.0, first.labels[1])
-            w = sq.solve(pre, both.G[-2:], both.h[-2:])
-            return None if w is None else (w, both)
-        # The cheapest slice: (cost, w, its rows, how many of them count: a soft slice keeps
-        # only its two direction rows hard). Its rows are joined once, at the end.
-        best: tuple[float, Array, _Rows, int] | None = None
-        for extra in slices:
-            if soft and len(extra.labels) > 2:
-                # The look-ahead rows (not the slice's two direction rows) with one slack,
-                # heavily penalised: the turn that comes closest to having the room.
-                if not soft_solvers:
-                    soft_solvers.append(make_solver("daqp") if cfg.solver == PLANAR else solver)
-                got_s = _solve_soft(P, q, rows, extra, soft_solvers[0], qp_time, soft_weight,
-                                    d_hi)
-                if got_s is not None:
-                    w, sl = got_s
-                    c_ = cost(w) + 0.5 * soft_weight * sl * sl
-                    if best is None or c_ < best[0] - 1e-9:
-                        best = (c_, w, extra, 2)
-                continue
-            w = sq.solve(pre, extra.G, extra.h)
-            if w is not None:
-                c_ = cost(w)
-                if best is None or c_ < best[0] - 1e-9:
-                    best = (c_, w, extra, len(extra.labels))
-        if best is None:
-            return None
-        _, w, extra, k = best
-        rr = _Rows()
-        rr.extend(rows)
-        rr.G += extra.G[:k]
-        rr.h += extra.h[:k]
-        rr.labels += extra.labels[:k]
-        return w, rr
+    by_stage = _Stages(cfg, sq, solver, (p00, p01, p11, q0, q1), qp_time, soft_weight, has_obs,
+                       look_edges, e_edges, full, rows_look, theta, psi_look, r_turn, d_hi)
 
     # Relaxation order, by priority: own obstacle look-ahead (safety) > (1e) > the look-ahead
     # for aircraft and formation points; the paper's problem without any look-ahead last.
@@ -1083,7 +1114,7 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
 
     if have_target:
         for status, rows, lo_, le_, lv_, so_ in stages:
-            got = solve(rows, lo_, le_, lv_, so_)
+            got = by_stage.solve(rows, lo_, le_, lv_, so_)
             if got is not None:
                 w, used = got
                 w0, w1 = w.tolist()
@@ -1406,25 +1437,27 @@ def _max_turn_in(G: Sequence[tuple[float, float]], h: Sequence[float], theta: fl
     grid = _turn_grid(psi, n)
     rows = list(zip(G, h, strict=True))
 
-    def meets(a: float) -> bool:
-        return _ray_interval(rows, math.cos(a), math.sin(a)) is not None
-
-    straight = meets(theta + grid[n])
+    straight = _meets(rows, theta + grid[n])
     best = psi
     for sign in (1.0, -1.0):
         if straight:
             lo_i, hi_i = -1, n  # grid[hi_i] passes, grid[lo_i] fails (-1: above psi)
             while hi_i - lo_i > 1:
                 mid = (lo_i + hi_i) // 2
-                if meets(theta + sign * grid[mid]):
+                if _meets(rows, theta + sign * grid[mid]):
                     hi_i = mid
                 else:
                     lo_i = mid
             found = grid[hi_i]
         else:
-            found = next((phi for phi in grid[:n] if meets(theta + sign * phi)), 0.0)
+            found = next((phi for phi in grid[:n] if _meets(rows, theta + sign * phi)), 0.0)
         best = min(best, found)
     return best
+
+
+def _meets(rows: Sequence[tuple[Sequence[float], float]], a: float) -> bool:
+    """Whether the ray at heading ``a`` passes :func:`_ray_interval`'s tests."""
+    return _ray_interval(rows, math.cos(a), math.sin(a)) is not None
 
 
 @functools.lru_cache(maxsize=8)

@@ -110,11 +110,16 @@ class ReferenceWindow:
         u~(t..t+N-1), shape (N, 2).
     next_state : ReferenceState
         (x~(t+1), e~(t+1)), the state to start the next outer step from.
+    source : ndarray or None
+        See below.
     """
 
     x: FloatArray
     u: FloatArray
     next_state: ReferenceState
+    source: FloatArray | None = None
+    """``[x~(t); e~(t); vec z]``, the input of :meth:`StateReference.window_map` that gave the
+    window (None when the loop of (13)-(14) made it)."""
 
 
 def reference_window(
@@ -208,6 +213,14 @@ class StateReference:
         """Restart the reference at ``x0`` with a zero integral."""
         self.state = ReferenceState.at(x0)
 
+    def window_map(self, n: int) -> FloatArray:
+        """:func:`reference_window_map` for windows of ``n`` steps (made once)."""
+        M = self._maps.get(n)
+        if M is None:
+            M = self._maps[n] = reference_window_map(self.model, self.gain, n,
+                                                     self.cfg.feedforward)
+        return M
+
     def step(self, z: ArrayLike) -> ReferenceWindow:
         """Produce the window for z~(t..t+N) and advance the state by one outer step."""
         zz = np.asarray(z, dtype=float)
@@ -218,14 +231,11 @@ class StateReference:
             out = reference_window(self.model, self.gain, self.state, zz, self.cfg.feedforward)
         else:
             n = zz.shape[0] - 1
-            M = self._maps.get(n)
-            if M is None:
-                M = self._maps[n] = reference_window_map(self.model, self.gain, n,
-                                                         self.cfg.feedforward)
-            y = M @ s
+            y = self.window_map(n) @ s
             xs = y[:NX * (n + 1)].reshape(n + 1, NX)
             us = y[NX * (n + 1):NX * (n + 1) + NU * n].reshape(n, NU)
             out = ReferenceWindow(x=xs, u=us,
-                                  next_state=ReferenceState(x=xs[1].copy(), e=y[-NZ:].copy()))
+                                  next_state=ReferenceState(x=xs[1].copy(), e=y[-NZ:].copy()),
+                                  source=s)
         self.state = out.next_state
         return out

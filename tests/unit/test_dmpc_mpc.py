@@ -187,6 +187,35 @@ def test_condensed_qp_data_from_one_matrix_equal_their_definitions(free):
     assert np.allclose(prob.lo, mpc._lo0 - const_d, rtol=1e-9, atol=1e-6)
 
 
+@pytest.mark.parametrize("free", [True, False])
+def test_qp_data_from_the_reference_layers_input_equal_those_from_its_window(free):
+    """bind_reference: F [x; s] gives the QP data of M [x; vec x~; vec u~], and the step the
+    same plan, for a window far from the origin with a curve in it."""
+    cfg = dataclasses.replace(DMPCConfig(), free_initial_state=free)
+    mpc = TubeMPC(cfg)
+    sr = StateReference(mpc.model, cfg.reference, [3000.0, 28.0, -1200.0, 4.0], n=N)
+    mpc.bind_reference(sr.window_map(N))
+    k = np.arange(N + 1, dtype=float)
+    z = np.column_stack([3000.0 + 30.0 * k, -1200.0 + 0.2 * k ** 2])
+    w = sr.step(z)
+    assert w.source is not None
+    x = w.x[0] + np.array([-10.0, -5.0, 8.0, 3.0])
+    prob_m, yoff_m = mpc._problem(x, w.x, w.u)
+    prob_f, yoff_f = mpc._problem(x, w.x, w.u, w.source)
+    assert np.allclose(yoff_f, yoff_m, rtol=1e-9, atol=1e-7)
+    assert np.allclose(prob_f.f, prob_m.f, rtol=1e-9, atol=1e-6)
+    assert np.allclose(prob_f.hi, prob_m.hi, rtol=1e-9, atol=1e-6)
+    assert np.allclose(prob_f.lo, prob_m.lo, rtol=1e-9, atol=1e-6)
+    a = mpc.step(x, w.x, w.u, w.source)
+    mpc.reset()
+    b = mpc.step(x, w.x, w.u)
+    assert a.status is b.status is SolveStatus.OPTIMAL
+    assert np.allclose(a.applied_u, b.applied_u, rtol=1e-9, atol=1e-9)
+    assert np.allclose(a.x_hat, b.x_hat, rtol=1e-9, atol=1e-6)
+    with pytest.raises(ValueError, match="window map"):
+        mpc.bind_reference(np.zeros((3, 48)))
+
+
 def test_reported_cost_is_the_cost_15_of_the_plan():
     cfg = DMPCConfig(dz=20.0)
     mpc = TubeMPC(cfg)
