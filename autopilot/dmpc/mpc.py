@@ -285,8 +285,9 @@ class TubeMPC:
             self.solver = solver
         self._build()
         self._plan: tuple[FloatArray, FloatArray] | None = None  # (x_hat, u_hat)
-        self._zset: tuple[FloatArray, int, FloatArray] | None = None
-        """(G, speed rows, constant part of g) of :meth:`reference_point_set`."""
+        self._zset: tuple[FloatArray, list[tuple[float, float, float, bool]]] | None = None
+        """(G, its rows as (g0, g1, constant part of g, a speed row?)) of
+        :meth:`reference_point_set`."""
         self._shifts = 0
         self.step_count = 0
         self.fallback_count = 0
@@ -619,8 +620,8 @@ class TubeMPC:
         z_prev, z_prev2 : array_like
             z~(t+N-1) and z~(t+N-2), (2,) each.
         """
-        zp = np.asarray(z_prev, dtype=float).reshape(2)
-        zp2 = np.asarray(z_prev2, dtype=float).reshape(2)
+        p0, p1 = np.asarray(z_prev, dtype=float).reshape(2).tolist()
+        q0, q1 = np.asarray(z_prev2, dtype=float).reshape(2).tolist()
         if self._zset is None:
             tau = self.config.tau
             gv = half_directions(self.config.v_facets)
@@ -629,9 +630,12 @@ class TubeMPC:
             a_ref = self.config.zacc_frac * self.a_max_tight
             G = np.vstack([gv, ga])
             G.setflags(write=False)  # handed out every step: shared, never changed
-            self._zset = (G, len(gv), np.concatenate([
-                np.full(len(gv), self.v_max_tight * tau), np.full(len(ga), a_ref * tau * tau)]))
-        G, nv, g0 = self._zset
-        # The speed rows act on z_prev, the acceleration rows on 2 z_prev - z_prev2.
-        g = G @ np.column_stack((zp, 2.0 * zp - zp2))
-        return G, np.concatenate((g[:nv, 0], g[nv:, 1])) + g0
+            c = [self.v_max_tight * tau] * len(gv) + [a_ref * tau * tau] * len(ga)
+            self._zset = (G, [(a, b, ck, k < len(gv)) for k, ((a, b), ck) in
+                              enumerate(zip(G.tolist(), c, strict=True))])
+        G, rows = self._zset
+        # The speed rows act on z_prev, the acceleration rows on 2 z_prev - z_prev2. Plain
+        # floats: two dozen rows of two numbers cost less than the calls of an array product.
+        d0, d1 = 2.0 * p0 - q0, 2.0 * p1 - q1
+        return G, np.array([a * p0 + b * p1 + ck if speed else a * d0 + b * d1 + ck
+                            for a, b, ck, speed in rows])
