@@ -10,6 +10,7 @@ import statistics
 import subprocess
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +34,8 @@ def _pct(xs: list[float], q: float) -> float:
 
 
 def swarm_steps(n_uav: int, horizon: int, solver: str, steps: int,
-                wp_solver: str = PLANAR, spacing_m: float = 250.0) -> dict[str, object]:
+                wp_solver: str = PLANAR, spacing_m: float = 250.0,
+                keep_times: bool = False) -> dict[str, Any]:
     """Fly n_uav planners on the nominal model past the paper's obstacles; time every step.
 
     The time of a step is the process's CPU time (``time.process_time_ns``) across
@@ -41,7 +43,8 @@ def swarm_steps(n_uav: int, horizon: int, solver: str, steps: int,
     ``solver`` is the tube QP's back end, ``wp_solver`` the waypoint QP's (layer 1). Up to 5
     aircraft fly the paper's V behind aircraft 0; a larger swarm starts on a grid ``spacing_m``
     apart, each aircraft to its own goal 8 km ahead (no formation), so that the number of
-    neighbours inside the cut-off, not the swarm's size, sets the cost."""
+    neighbours inside the cut-off, not the swarm's size, sets the cost. ``keep_times``: the
+    step times themselves too (``times``, seconds)."""
     params = {"DMPC_N": horizon, "DMPC_WP_SOLVER": WP_SOLVERS.index(wp_solver)}
     tube_ids = {n: k for k, n in SOLVER_NAMES.items()}
     if solver in tube_ids:
@@ -84,17 +87,32 @@ def swarm_steps(n_uav: int, horizon: int, solver: str, steps: int,
             "steps": steps * n_uav, "median_us": statistics.median(times) * 1e6,
             "p99_us": _pct(times, 99) * 1e6, "max_us": max(times) * 1e6, "fallbacks": fb,
             "near_mean": near / max(1, len(times)), "spacing_m": spacing_m,
-            "build": _native.mode()}
+            "build": _native.mode(), **({"times": times} if keep_times else {})}
 
 
-def interpreted_steps(steps: int) -> dict[str, object]:
-    """:func:`swarm_steps` (5 aircraft, N = 20, defaults) with the DMPC modules interpreted
-    (``AEROSWARM_PURE=1``, autopilot/_native.py), in a process of its own: the build is chosen
-    at import."""
+def headline(steps: int, rounds: int) -> dict[str, Any]:
+    """The target case (5 aircraft, N = 20, default solvers) flown ``rounds`` times, after a
+    short untimed flight: the process's first calls (imports inside functions, caches, numpy's
+    first dispatches) are no step's cost. Median and p99 over all the rounds' steps together,
+    and each round's median (the spread the machine adds)."""
+    swarm_steps(5, 20, "daqp", 10)
+    rs = [swarm_steps(5, 20, "daqp", steps, keep_times=True) for _ in range(rounds)]
+    pooled = [t for r in rs for t in r.pop("times")]
+    out = dict(rs[0])
+    out.update(steps=len(pooled), median_us=statistics.median(pooled) * 1e6,
+               p99_us=_pct(pooled, 99) * 1e6, max_us=max(pooled) * 1e6,
+               fallbacks=sum(int(r["fallbacks"]) for r in rs), rounds=rounds,
+               round_medians_us=[float(r["median_us"]) for r in rs])
+    return out
+
+
+def interpreted_headline(steps: int, rounds: int) -> dict[str, Any]:
+    """:func:`headline` with the DMPC modules interpreted (``AEROSWARM_PURE=1``,
+    autopilot/_native.py), in a process of its own: the build is chosen at import."""
     env = dict(os.environ, **{_native.PURE_ENV: "1"})
     here = os.path.dirname(os.path.abspath(__file__))
     code = (f"import sys, json; sys.path.insert(0, {here!r}); import autopilot, bench_dmpc; "
-            f"print(json.dumps(bench_dmpc.swarm_steps(5, 20, 'daqp', {steps})))")
+            f"print(json.dumps(bench_dmpc.headline({steps}, {rounds})))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True, timeout=600)
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
@@ -139,6 +157,9 @@ def solution_error(horizon: int = 20, trials: int = 30) -> list[dict[str, float]
 
 def run(quick: bool = False) -> dict[str, object]:
     steps = 40 if quick else 150
+    rounds = 1 if quick else 5
+    # The target case first, in rounds, for the default build and for the interpreted one.
+    by_build = [headline(steps, rounds), interpreted_headline(steps, rounds)]
     by_solver = [swarm_steps(5, 20, s, steps) for s in TUBE_SOLVERS]
     # The waypoint QP through DAQP, as before the exact planar solver became the default.
     by_solver.append(swarm_steps(5, 20, "daqp", steps, wp_solver="daqp"))
@@ -146,8 +167,6 @@ def run(quick: bool = False) -> dict[str, object]:
     by_size = [swarm_steps(n, 20, "daqp", max(10, steps // (n // 5))) for n in (5, 20, 100)]
     # The same 100 aircraft four times as far apart: fewer inside the cut-off, cheaper steps.
     by_size.append(swarm_steps(100, 20, "daqp", max(10, steps // 20), spacing_m=1000.0))
-    # The default build (compiled where a C compiler was found) against the interpreted one.
-    by_build = [swarm_steps(5, 20, "daqp", steps), interpreted_steps(steps)]
     return {"by_solver": by_solver, "by_horizon": by_n, "by_swarm": by_size,
             "by_build": by_build, "solution_error": solution_error()}
 
@@ -177,20 +196,35 @@ def markdown(res: dict, prev: dict | None) -> str:
              "", "| section | aircraft | spacing m | N | tube solver | waypoint solver | near | "
              "build | median us | p99 us | fallbacks |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for section in ("by_solver", "by_horizon", "by_swarm", "by_build"):
+    def prev_target(build: str) -> dict | None:
+        # The same build's target row; before there were target rows (session 4 and older,
+        # all interpreted), the by_solver row of the default solvers.
+        got = next((q for q in (prev or {}).get("by_build", []) if q.get("build") == build),
+                   None)
+        return got or next((q for q in (prev or {}).get("by_solver", [])
+                            if q["solver"] == "daqp" and q.get("wp_solver") == PLANAR), None)
+
+    for section in ("by_build", "by_solver", "by_horizon", "by_swarm"):
         for r in res.get(section, []):
-            p = prev_of(section, (r["uavs"], r["N"], r["solver"], r.get("spacing_m", 250.0)))
-            if section == "by_build":  # old (interpreted) -> new, per build
-                p = next((q for q in (prev or {}).get("by_solver", [])
-                          if r.get("build") == "pure" and q["solver"] == "daqp"
-                          and q.get("wp_solver") == r.get("wp_solver")), None)
+            if section == "by_build":
+                p = prev_target(str(r.get("build")))
+            else:
+                p = prev_of(section, (r["uavs"], r["N"], r["solver"], r.get("spacing_m", 250.0)))
             near = f"{r['near_mean']:.1f}" if "near_mean" in r else "-"
-            lines.append(f"| {section} | {r['uavs']} | {r.get('spacing_m', 250.0):.0f} | "
+            name = "target" if section == "by_build" else section
+            lines.append(f"| {name} | {r['uavs']} | {r.get('spacing_m', 250.0):.0f} | "
                          f"{r['N']} | {r['solver']} | "
                          f"{r.get('wp_solver', '-')} | "
                          f"{near} | {r.get('build', 'pure')} | "
                          f"{pair(p and p['median_us'], r['median_us'], '{:.0f}')} | "
                          f"{pair(p and p['p99_us'], r['p99_us'], '{:.0f}')} | {r['fallbacks']} |")
+    for r in res.get("by_build", []):
+        if "round_medians_us" in r:
+            lines.append("")
+            lines.append(f"`target`, {r.get('build')}: {r['rounds']} rounds of "
+                         f"{r['steps'] // max(1, r['rounds'])} aircraft-steps after an untimed "
+                         "warm-up flight, median and p99 over all of them; the rounds' medians "
+                         + ", ".join(f"{m:.0f}" for m in r["round_medians_us"]) + " us.")
     lines += ["", "Tube QP alone (N = 20, 30 problems), error against proxsuite at 1e-10:", "",
               "| solver | median us | p99 us | max abs error |", "| --- | --- | --- | --- |"]
     for r in res["solution_error"]:

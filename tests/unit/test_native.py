@@ -89,17 +89,22 @@ def _run_in_subprocess(call: str, pure: bool) -> dict[str, Any]:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
-def test_interpreted_and_compiled_modules_fly_the_same() -> None:
+def _both_builds(call: str, n: int) -> tuple[list[Any], list[Any]]:
+    """``call``'s steps interpreted and compiled (each run really used that build)."""
     if not _native.native_state().usable:
         pytest.skip("no current compiled build to compare (no C compiler, or stale)")
-    pure = _run_in_subprocess("fly(60)", pure=True)
-    native = _run_in_subprocess("fly(60)", pure=False)
+    pure = _run_in_subprocess(call, pure=True)
+    native = _run_in_subprocess(call, pure=False)
     assert pure["mode"] == "pure" and str(pure["file"]).endswith(".py")
     assert native["mode"] == "mypyc" and str(native["file"]).endswith(SUFFIX)
-    assert len(pure["steps"]) == len(native["steps"]) == 300
+    assert len(pure["steps"]) == len(native["steps"]) == n
+    return pure["steps"], native["steps"]
+
+
+def test_interpreted_and_compiled_modules_fly_the_same() -> None:
+    pure, native = _both_builds("fly(60)", 300)
     statuses = set()
-    for (a_p, st_p, act_p), (a_n, st_n, act_n) in zip(pure["steps"], native["steps"],
-                                                      strict=True):
+    for (a_p, st_p, act_p), (a_n, st_n, act_n) in zip(pure, native, strict=True):
         assert st_p == st_n and act_p == act_n
         assert a_p == pytest.approx(a_n, rel=1e-9, abs=1e-9)
         statuses.add(st_p)
@@ -108,17 +113,11 @@ def test_interpreted_and_compiled_modules_fly_the_same() -> None:
 
 
 def test_interpreted_and_compiled_control_modules_fly_the_same() -> None:
-    if not _native.native_state().usable:
-        pytest.skip("no current compiled build to compare (no C compiler, or stale)")
-    pure = _run_in_subprocess("fly_autopilot(20)", pure=True)
-    native = _run_in_subprocess("fly_autopilot(20)", pure=False)
-    assert pure["mode"] == "pure" and str(pure["file"]).endswith(".py")
-    assert native["mode"] == "mypyc" and str(native["file"]).endswith(SUFFIX)
-    assert len(pure["steps"]) == len(native["steps"]) == 20
-    for a, b in zip(pure["steps"], native["steps"], strict=True):
+    pure, native = _both_builds("fly_autopilot(20)", 20)
+    for a, b in zip(pure, native, strict=True):
         assert a == pytest.approx(b, rel=1e-9, abs=1e-9)
     # It flew: the loiter has moved the aircraft away from its start.
-    north, east = pure["steps"][-1][0], pure["steps"][-1][1]
+    north, east = pure[-1][0], pure[-1][1]
     assert math.hypot(north, east) > 100.0
 
 
