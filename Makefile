@@ -15,8 +15,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The control math (DMPC, estimator, inner loops) compiled with mypyc at install (setup.py,
-# autopilot/_native.py), and again in place when a source is newer than its build. Without a C
-# compiler it runs interpreted.
+# autopilot/_native.py), and again in place when a source differs from the one compiled. Without
+# a C compiler it runs interpreted.
 NATIVE := $(VENV)/.native-stamp
 $(NATIVE): $(STAMP) setup.py autopilot/_native.py \
 	    $(wildcard autopilot/dmpc/*.py autopilot/control/*.py)

@@ -10,7 +10,13 @@ from pathlib import Path
 from setuptools import setup
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from autopilot._native import GROUP, ROOT, pure_requested, sources  # noqa: E402
+from autopilot._native import (  # noqa: E402
+    GROUP,
+    ROOT,
+    pure_requested,
+    sources,
+    write_manifest,
+)
 
 
 def native_extensions() -> list:
@@ -20,6 +26,7 @@ def native_extensions() -> list:
         from mypyc.build import mypycify
 
         paths = [str(p.relative_to(ROOT)) for p in sources()]
+        write_manifest()  # what is compiled, so that an edit afterwards is seen (_native.py)
         exts = mypycify(["--ignore-missing-imports", *paths], opt_level="3", group_name=GROUP)
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - mypy's errors exit
         print(f"aeroswarm: not compiling the DMPC modules ({exc!r}): they run interpreted",

@@ -9,18 +9,21 @@ and that Python imports in their place. Nothing else changes: without a C compil
 (``tests/unit/test_native.py`` flies both and compares). docs/performance.md has the
 numbers.
 
-A compiled module is *stale* when its source is newer than the extension (an edit after the
-build). mypyc compiles the modules as one group whose calls between them are direct C calls, so
-a mix of compiled and interpreted modules would run old code: when any one is stale (or missing,
-or ``AEROSWARM_PURE`` is set) all of them are imported from their sources, with a warning, until
+A compiled module is *stale* when its source is not the one it was compiled from (an edit after
+the build: the build records each source's digest, :func:`write_manifest`). mypyc compiles the
+modules as one group whose calls between them are direct C calls, so a mix of compiled and
+interpreted modules would run old code: when any one is stale (or missing, or
+``AEROSWARM_PURE`` is set) all of them are imported from their sources, with a warning, until
 the next ``make setup`` rebuilds them. :func:`install_guard` runs when ``autopilot`` is
 imported, before any of them is.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.machinery
 import importlib.util
+import json
 import logging
 import os
 import sys
@@ -100,24 +103,47 @@ class NativeState:
         return not self.stale and not self.missing
 
 
+def manifest_path(root: Path = ROOT, group: str = GROUP) -> Path:
+    """Where the build records its sources' digests: beside the group's library."""
+    pkg, _, name = group.rpartition(".")
+    return root.joinpath(*pkg.split(".")) / f"{name}_build.json"
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def write_manifest(root: Path = ROOT, modules: Sequence[str] = NATIVE_MODULES,
+                   group: str = GROUP) -> Path:
+    """Record the digest of each module's source as it is compiled (``setup.py``)."""
+    digests = {m: _digest(root.joinpath(*m.split(".")).with_suffix(".py")) for m in modules}
+    path = manifest_path(root, group)
+    path.write_text(json.dumps(digests, indent=1, sort_keys=True) + "\n")
+    return path
+
+
 def native_state(root: Path = ROOT, modules: Sequence[str] = NATIVE_MODULES,
                  group: str = GROUP) -> NativeState:
-    """Compare each module's source with its build (modification times).
+    """Compare each module's source with the one its extension was built from.
 
-    A module's extension is a small shim; its code is in the group's shared library, which a
-    rebuild rewrites while the shims it leaves alone when they come out the same. So a
-    module counts as built at the later of the two times, and as missing without either."""
+    The build records the sources' SHA-256 (:func:`write_manifest`), and the package carries
+    the record (an installed wheel too). Contents, not modification times: an install gives
+    every file its own time. A module counts as missing without its extension, without the
+    group's shared library (where the code is; the extension is a shim), or without a record;
+    as stale when its source differs from the recorded one."""
     lib = extension_of(root.joinpath(*f"{group}__mypyc".split(".")).with_suffix(".py"))
-    lib_mtime = lib.stat().st_mtime if lib is not None else None
+    try:
+        recorded = json.loads(manifest_path(root, group).read_text())
+    except (OSError, ValueError):
+        recorded = {}
     compiled: list[str] = []
     stale: list[str] = []
     missing: list[str] = []
     for name in modules:
         src = root.joinpath(*name.split(".")).with_suffix(".py")
-        ext = extension_of(src)
-        if ext is None or lib_mtime is None:
+        if extension_of(src) is None or lib is None or name not in recorded:
             missing.append(name)
-        elif src.exists() and src.stat().st_mtime > max(ext.stat().st_mtime, lib_mtime):
+        elif not src.exists() or _digest(src) != recorded[name]:
             stale.append(name)
         else:
             compiled.append(name)

@@ -133,30 +133,32 @@ def test_pure_env_imports_every_native_module_from_its_source() -> None:
 
 
 def test_native_state_tells_current_stale_and_missing_extensions(tmp_path: Path) -> None:
+    """By the sources' digests recorded at the build, not by file times (an installed wheel
+    gives every file its own)."""
     pkg = tmp_path / "pkg"
     pkg.mkdir()
-    (pkg / "plain.py").write_text("x = 1\n")
-    for name in ("fresh", "edited", "rebuilt"):
-        (pkg / f"{name}.py").write_text("x = 1\n")
+    names = ("pkg.fresh", "pkg.edited", "pkg.plain")
+    for name in ("fresh", "edited", "plain"):
+        (pkg / f"{name}.py").write_text(f"x = {name!r}\n")
+    for name in ("fresh", "edited"):
         (pkg / f"{name}{SUFFIX}").write_bytes(b"")  # the shims
     lib = pkg / f"grp__mypyc{SUFFIX}"  # the group's library: the code
     lib.write_bytes(b"")
-    os.utime(pkg / "fresh.py", (1_000.0, 1_000.0))
-    os.utime(pkg / f"fresh{SUFFIX}", (2_000.0, 2_000.0))
-    os.utime(pkg / f"edited{SUFFIX}", (1_000.0, 1_000.0))
-    os.utime(pkg / "edited.py", (3_000.0, 3_000.0))  # edited after the build
-    # Edited, then rebuilt: the library is new, its shim (unchanged) is not.
-    os.utime(pkg / f"rebuilt{SUFFIX}", (1_000.0, 1_000.0))
-    os.utime(pkg / "rebuilt.py", (2_000.0, 2_000.0))
-    os.utime(lib, (2_500.0, 2_500.0))
-    names = ("pkg.fresh", "pkg.edited", "pkg.rebuilt", "pkg.plain")
+    manifest = _native.write_manifest(tmp_path, names, group="pkg.grp")
+    assert manifest == pkg / "grp_build.json"
+    (pkg / "edited.py").write_text("x = 'edited after the build'\n")
+    os.utime(pkg / "fresh.py", (time.time() + 100.0,) * 2)  # touched, not changed
     state = _native.native_state(tmp_path, names, group="pkg.grp")
-    assert state.compiled == ("pkg.fresh", "pkg.rebuilt")
+    assert state.compiled == ("pkg.fresh",)
     assert state.stale == ("pkg.edited",)
     assert state.missing == ("pkg.plain",)
     assert not state.usable
     assert _native.native_state(tmp_path, ("pkg.fresh",), group="pkg.grp").usable
     lib.unlink()  # shims without their library cannot load
+    assert _native.native_state(tmp_path, ("pkg.fresh",), group="pkg.grp").missing == (
+        "pkg.fresh",)
+    lib.write_bytes(b"")
+    manifest.unlink()  # nothing says what was compiled
     assert _native.native_state(tmp_path, ("pkg.fresh",), group="pkg.grp").missing == (
         "pkg.fresh",)
 
@@ -171,7 +173,7 @@ def test_a_stale_build_is_not_loaded(tmp_path: Path) -> None:
     shutil.copytree(REPO / "autopilot", copy, ignore=shutil.ignore_patterns("__pycache__"))
     edited = copy / "dmpc" / "mpc.py"
     assert _native.extension_of(edited) is not None
-    os.utime(edited, (time.time() + 60.0,) * 2)  # after every file of the build
+    edited.write_text(edited.read_text() + "\n# edited after the build\n")
     env = dict(os.environ, PYTHONPATH=str(tmp_path))
     env.pop(_native.PURE_ENV, None)
     code = ("import autopilot, autopilot._native as n, autopilot.dmpc.qp as q; "
