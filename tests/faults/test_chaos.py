@@ -163,11 +163,21 @@ def test_dead_aircraft_circle_stops_growing_and_the_others_plan_normally(runs):
     for u in (0, 1):
         log = (res.out_dir / "logs" / f"companion{u}.log").read_text()
         assert "held at DMPC_STALE_CAP_S" in log and "'uav2'" in log, u
-        wp = [json.loads(m.data)["waypoint_status"] for _, ch, m in read_messages(res.mcap)
-              if ch.topic == f"/uav{u}/dmpc" and m.log_time / 1e9 > f["start_s"] + 30.0
+        # From when the circle is held: an aircraft the grown circle had already reached is
+        # then inside a fixed region and falls back (clearance) until it is out, which took
+        # 3 and 15 s for the two aircraft of the CI run looked at (it depends on where the
+        # swarm is at the kill; from a fixed 30 s after the kill, that run still had 4 of one
+        # aircraft's 30 steps in fallback). From its first planned step on, it plans
+        # normally. Growing without end, the circle would keep it in fallback: this fails.
+        wp = [(m.log_time / 1e9, json.loads(m.data)["waypoint_status"])
+              for _, ch, m in read_messages(res.mcap)
+              if ch.topic == f"/uav{u}/dmpc" and m.log_time / 1e9 > f["start_s"] + 20.0
               and not c0 <= m.log_time / 1e9 <= c1]
-        assert len(wp) > 20, (u, len(wp))
-        assert sum(s.startswith("FALLBACK") for s in wp) <= 0.1 * len(wp), (u, wp)
+        clear = next((k for k, (_, s) in enumerate(wp) if not s.startswith("FALLBACK")), None)
+        assert clear is not None and wp[clear][0] <= f["start_s"] + 60.0, (u, wp[:40])
+        after = [s for _, s in wp[clear:]]
+        assert len(after) >= 10, (u, len(after))
+        assert sum(s.startswith("FALLBACK") for s in after) <= 0.1 * len(after), (u, after)
 
 
 def test_cut_link_is_planned_around_as_stale_without_a_separation_violation(runs):
