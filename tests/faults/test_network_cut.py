@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import time
 
@@ -91,9 +92,15 @@ def test_a_cut_link_between_hosts_is_planned_around_and_rejoined(two_hosts, tmp_
         # ahead during the cut, which the machine's load sets: docs/reliability.md.)
     logs_a = (tmp_path / "a" / "logs" / "companion0.log").read_text()
     logs_b = (tmp_path / "b" / "logs" / "companion2.log").read_text()
-    for text, who in ((logs_a, "[2]"), (logs_b, "[0, 1]")):
-        assert f"from {who} within 1.5 s; planning around them as stale neighbours" in text, \
-            text[-2000:]
+    # Each side waited for the other's aircraft once and then planned around them. Those
+    # whose plans stop at different steps are named in different lines (one CI run: [1] at
+    # t = 57 s, then [0] at 58 s), so the lines are taken together.
+    for text, who in ((logs_a, {2}), (logs_b, {0, 1})):
+        named = set()
+        for m in re.finditer(r"from \[([\d, ]*)\] within 1\.5 s; planning around them as "
+                             r"stale neighbours", text):
+            named |= {int(v) for v in m.group(1).split(",") if v.strip()}
+        assert who <= named, (who, named, text[-2000:])
     # The link is back: aircraft 2's statuses reach host a's recorder over Zenoh again, stamped
     # later than any of aircraft 2's before the cut.
     st2 = rec.dmpc[2]
