@@ -29,7 +29,7 @@ def native_extensions() -> list:
         write_manifest()  # what is compiled, so that an edit afterwards is seen (_native.py)
         exts = mypycify(["--ignore-missing-imports", *paths], opt_level="3", group_name=GROUP)
     except (Exception, SystemExit) as exc:  # noqa: BLE001 - mypy's errors exit
-        print(f"aeroswarm: not compiling the DMPC modules ({exc!r}): they run interpreted",
+        print(f"aeroswarm: not compiling the control math ({exc!r}): it runs interpreted",
               file=sys.stderr)
         return []
     for ext in exts:

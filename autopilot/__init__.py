@@ -10,7 +10,7 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
-# The DMPC's compiled modules (mypyc), or their sources when the build is stale or absent.
+# The control math compiled (mypyc), or its sources when the build is stale or absent.
 from autopilot._native import install_guard as _install_guard  # noqa: E402
 
 _install_guard()

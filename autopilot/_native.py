@@ -65,9 +65,13 @@ def pure_requested(env: dict[str, str] | None = None) -> bool:
     return (os.environ if env is None else env).get(PURE_ENV, "") not in ("", "0")
 
 
+def _source(root: Path, module: str) -> Path:
+    return root.joinpath(*module.split(".")).with_suffix(".py")
+
+
 def sources(root: Path = ROOT) -> list[Path]:
     """The ``.py`` files of :data:`NATIVE_MODULES` under ``root``."""
-    return [root.joinpath(*m.split(".")).with_suffix(".py") for m in NATIVE_MODULES]
+    return [_source(root, m) for m in NATIVE_MODULES]
 
 
 def extension_of(source: Path) -> Path | None:
@@ -88,7 +92,7 @@ class NativeState:
     compiled : tuple of str
         Modules with an up-to-date extension.
     stale : tuple of str
-        Modules whose source is newer than their extension.
+        Modules whose source differs from the one their extension was built from.
     missing : tuple of str
         Modules without an extension.
     """
@@ -116,7 +120,7 @@ def _digest(path: Path) -> str:
 def write_manifest(root: Path = ROOT, modules: Sequence[str] = NATIVE_MODULES,
                    group: str = GROUP) -> Path:
     """Record the digest of each module's source as it is compiled (``setup.py``)."""
-    digests = {m: _digest(root.joinpath(*m.split(".")).with_suffix(".py")) for m in modules}
+    digests = {m: _digest(_source(root, m)) for m in modules}
     path = manifest_path(root, group)
     path.write_text(json.dumps(digests, indent=1, sort_keys=True) + "\n")
     return path
@@ -131,7 +135,7 @@ def native_state(root: Path = ROOT, modules: Sequence[str] = NATIVE_MODULES,
     every file its own time. A module counts as missing without its extension, without the
     group's shared library (where the code is; the extension is a shim), or without a record;
     as stale when its source differs from the recorded one."""
-    lib = extension_of(root.joinpath(*f"{group}__mypyc".split(".")).with_suffix(".py"))
+    lib = extension_of(_source(root, f"{group}__mypyc"))
     try:
         recorded = json.loads(manifest_path(root, group).read_text())
     except (OSError, ValueError):
@@ -140,7 +144,7 @@ def native_state(root: Path = ROOT, modules: Sequence[str] = NATIVE_MODULES,
     stale: list[str] = []
     missing: list[str] = []
     for name in modules:
-        src = root.joinpath(*name.split(".")).with_suffix(".py")
+        src = _source(root, name)
         if extension_of(src) is None or lib is None or name not in recorded:
             missing.append(name)
         elif not src.exists() or _digest(src) != recorded[name]:
@@ -191,7 +195,7 @@ def install_guard() -> str:
         why = (f"{PURE_ENV} is set" if pure_requested()
                else f"stale: {', '.join(state.stale)}; missing: {', '.join(state.missing)}"
                " (run `make setup` to rebuild)")
-        log.warning("aeroswarm: running the DMPC modules interpreted (%s)", why)
+        log.warning("aeroswarm: running the control math interpreted (%s)", why)
     sys.meta_path.insert(0, _SourceFinder(NATIVE_MODULES))
     _MODE = "pure"
     return _MODE

@@ -675,20 +675,19 @@ class _Stages:
     a closure and its environment refer to each other, and every step left such a cycle for the
     garbage collector to find (~5 % of the step)."""
 
-    def __init__(self, cfg: WaypointConfig, sq: _StepQP, solver: QPSolver,
-                 cost_c: tuple[float, float, float, float, float], qp_time: list[float],
-                 soft_weight: float, has_obs: bool,
+    def __init__(self, cfg: WaypointConfig, sq: _StepQP, soft_weight: float, has_obs: bool,
                  look_edges: list[tuple[tuple[float, float], float, str, float]],
                  e_edges: list[tuple[Array | tuple[float, float], float, str]], full: _Rows,
-                 rows_look: _Rows, theta: float, psi_look: float, r_turn: float,
-                 d_hi: float) -> None:
-        self.cfg, self.sq, self.solver, self.qp_time = cfg, sq, solver, qp_time
-        self.P, self.q = sq.P, sq.q
-        self.c = cost_c
+                 rows_look: _Rows, theta: float, psi_look: float, r_turn: float) -> None:
+        # The cost, the back end, the solve-time sum and d_hi (B's radius) are the step QP's.
+        self.cfg, self.sq, self.d_hi = cfg, sq, sq.r_b
+        (p00, p01), (_, p11) = sq.P.tolist()
+        q0, q1 = sq.q.tolist()
+        self.c = (p00, p01, p11, q0, q1)
         self.soft_weight, self.has_obs = soft_weight, has_obs
         self.look_edges, self.e_edges, self.full, self.rows_look = (look_edges, e_edges, full,
                                                                     rows_look)
-        self.theta, self.psi_look, self.r_turn, self.d_hi = theta, psi_look, r_turn, d_hi
+        self.theta, self.psi_look, self.r_turn = theta, psi_look, r_turn
         # Slices by (look_obs, look_e), with whether none of their look-ahead rows can bind.
         self.slice_cache: dict[tuple[bool, bool], tuple[list[_Rows], bool]] = {}
         # The soft look-ahead QP has a slack, three unknowns: a general back end for it (made
@@ -750,9 +749,9 @@ class _Stages:
                 # heavily penalised: the turn that comes closest to having the room.
                 if not self.soft_solvers:
                     self.soft_solvers.append(make_solver("daqp") if self.cfg.solver == PLANAR
-                                             else self.solver)
-                got_s = _solve_soft(self.P, self.q, rows, extra, self.soft_solvers[0],
-                                    self.qp_time, self.soft_weight, self.d_hi)
+                                             else self.sq.solver)
+                got_s = _solve_soft(self.sq.P, self.sq.q, rows, extra, self.soft_solvers[0],
+                                    self.sq.clock, self.soft_weight, self.d_hi)
                 if got_s is not None:
                     w, sl = got_s
                     c_ = self.cost(w) + 0.5 * self.soft_weight * sl * sl
@@ -1079,8 +1078,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         for nx, ny, c in (_obstacle_edge(hz),)
     ]
 
-    by_stage = _Stages(cfg, sq, solver, (p00, p01, p11, q0, q1), qp_time, soft_weight, has_obs,
-                       look_edges, e_edges, full, rows_look, theta, psi_look, r_turn, d_hi)
+    by_stage = _Stages(cfg, sq, soft_weight, has_obs, look_edges, e_edges, full, rows_look,
+                       theta, psi_look, r_turn)
 
     # Relaxation order, by priority: own obstacle look-ahead (safety) > (1e) > the look-ahead
     # for aircraft and formation points; the paper's problem without any look-ahead last.
