@@ -256,6 +256,8 @@ class Airframe:
         self.wind = wind
         self.dt_s = float(dt_s)
         self._steps = 0
+        self.diverged = False
+        """JSBSim's state was not all finite at the last :meth:`truth`."""
         _install_logger()  # JSBSim writes to stdout otherwise
         fdm = jsbsim.FGFDMExec(str(ROOT_DIR), None)
         fdm.set_debug_level(0)
@@ -377,7 +379,10 @@ class Airframe:
             wn,
             we,
             wd,
-        ) = map(_get_double, self._nodes)
+        ) = raw = tuple(map(_get_double, self._nodes))
+        # Every field below derives from these: one sum tells whether JSBSim's state is still
+        # numbers (it went NaN once, a dead autopilot's airframe in the ground: see Fleet).
+        self.diverged = not math.isfinite(sum(raw))
         g = FT / mass_slug  # lbf / slug = ft/s^2 -> m/s^2
         # positional, in the field order _fast_constructor checked (see _new_truth_state)
         return _new_truth_state(

@@ -15,7 +15,7 @@ import os
 import selectors
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from autopilot.geo import GeoOrigin
 from autopilot.msg import ActuatorControls, GpsFix, ImuSample, TruthState
@@ -98,6 +98,8 @@ class WorldReport:
     frames_ok: list[int] = field(default_factory=list)
     lost_links: dict[int, dict[str, object]] = field(default_factory=dict)
     """SIM_LINK_LOSS = 1: each autopilot left behind, with the step, time and reason."""
+    wrecked: dict[int, dict[str, float]] = field(default_factory=dict)
+    """Airframes whose physics diverged, with the step and time (:attr:`Fleet.wrecked`)."""
     faults: list[dict[str, object]] = field(default_factory=list)
     wall_at_s: list[float] = field(default_factory=list)
     """Item k: the wall time (monotonic, system-wide on Linux) at which simulated second k + 1
@@ -140,6 +142,11 @@ class Fleet:
             raise
         self.step_count = 0
         self.truths: list[TruthState] = [af.truth() for af in self.airframes]
+        self.wrecked: dict[int, dict[str, float]] = {}
+        """Airframes whose physics diverged (a non-finite JSBSim state), by index, with the
+        step and time: from then on held at their last finite state, the clock going on, and
+        no longer stepped, so that the world and the other aircraft fly on (a CI run's world
+        died encoding a NaN latitude after a dead autopilot's airframe hit the ground)."""
 
     @property
     def time_us(self) -> int:
@@ -150,7 +157,14 @@ class Fleet:
         send_truth = bool(self._truth_every) and self.step_count % self._truth_every == 0
         out = []
         for i, (af, suite) in enumerate(zip(self.airframes, self.sensors, strict=True)):
-            truth = af.truth()
+            truth = af.truth() if i not in self.wrecked else None
+            if truth is None or af.diverged:
+                if i not in self.wrecked:
+                    t_s = self.step_count * self.dt_s
+                    self.wrecked[i] = {"step": self.step_count, "time_s": t_s}
+                    log.error("airframe %d: physics diverged (non-finite JSBSim state) at "
+                              "t = %.2f s: held at its last finite state from now on", i, t_s)
+                truth = replace(self.truths[i], time_us=round(self.step_count * self.dt_s * 1e6))
             self.truths[i] = truth
             imu, gps = suite.sample(truth)
             out.append((imu, gps, truth if send_truth else None))
@@ -158,7 +172,9 @@ class Fleet:
 
     def advance(self, controls: Sequence[ActuatorControls | None]) -> None:
         """Apply each airframe's answer (None keeps the last) and step physics by dt."""
-        for af, c in zip(self.airframes, controls, strict=True):
+        for i, (af, c) in enumerate(zip(self.airframes, controls, strict=True)):
+            if i in self.wrecked:
+                continue
             if c is not None:
                 af.set_controls(c)
             af.step()
@@ -362,6 +378,8 @@ class World:
             report.stale_replies = [lk.stale_replies for lk in self.links]
             report.frames_ok = [lk.stats.frames_ok for lk in self.links]
             report.lost_links = {self.ids[i]: v for i, v in self.lost.items()}
+            if self.fleet is not None:
+                report.wrecked = {self.ids[i]: v for i, v in self.fleet.wrecked.items()}
             report.faults = list(self._faults.log)
             self.last_report = report
         return report

@@ -301,3 +301,39 @@ def test_truth_matches_the_geo_projection_and_constructor_exactly():
     t = a.truth()
     assert t.position_ned_m == a.origin.to_ned(t.lat_deg, t.lon_deg, t.alt_m)
     a.close()
+
+
+def test_a_diverged_airframe_is_held_and_the_fleet_flies_on():
+    """A JSBSim state gone NaN (seen once: a dead autopilot's airframe flown into the ground on
+    its last commands; not reproducible on demand, so forced here with a NaN elevator command
+    written into JSBSim itself) is held at its last finite state, logged and counted, and its
+    frames still encode; the other airframe flies on unchanged."""
+    from autopilot.mavlink.codec import MavlinkCodec
+    from autopilot.params import ParamStore
+    from sim.world import PARAMS, Fleet
+
+    def fleet() -> Fleet:
+        return Fleet(GeoOrigin(41.1, 14.2, 50.0),
+                     [InitialCondition((0.0, 0.0, -300.0), 0.0, 30.0)] * 2, WindConfig(), 1,
+                     ParamStore(PARAMS, {}))
+
+    ref, f = fleet(), fleet()
+    codec = MavlinkCodec(0, 51)
+    try:
+        for k in range(240):
+            if k == 60:
+                f.airframes[1]._fdm["fcs/elevator-cmd-norm"] = math.nan  # the forced fault
+            ref.sense()
+            for imu, gps, truth in f.sense():
+                for m in (imu, gps, truth):
+                    if m is not None:
+                        assert codec.encode(m)
+            ref.advance([None, None])
+            f.advance([None, None])
+        assert list(f.wrecked) == [1] and 60 / 120 <= f.wrecked[1]["time_s"] <= 70 / 120
+        held = f.truths[1]
+        assert math.isfinite(held.lat_deg + held.alt_m) and held.time_us == round(239 * 1e6 / 120)
+        assert f.truths[0] == ref.truths[0]
+    finally:
+        ref.close()
+        f.close()
