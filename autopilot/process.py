@@ -351,10 +351,15 @@ class AutopilotProcess:
             elif isinstance(msg, ImuSample):
                 self.now_us = msg.time_us
                 controls, frames = self.ap.on_sensor(msg)
-                self.links.send(frames)
                 if self._companion_due(frames):
+                    self.links.send(frames)
                     self._await_companion(msg.time_us)
-                self._sock.sendall(self.hil.encode(controls))
+                    self._sock.sendall(self.hil.encode(controls))
+                else:
+                    # The answer first: the world (and the whole swarm's lockstep) waits for it,
+                    # the telemetry's receivers do not.
+                    self._sock.sendall(self.hil.encode(controls))
+                    self.links.send(frames)
         self.ap.stats.hil_bad_frames = self.hil.stats.bad_frames
         return True
 

@@ -7,15 +7,16 @@ import random
 import socket
 import threading
 import time
+from dataclasses import replace
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from autopilot.geo import GeoOrigin
 from autopilot.params import ParamStore
-from sim.airframe import InitialCondition
+from sim.airframe import InitialCondition, WindConfig
 from sim.errors import LinkTimeout, SimError
-from sim.world import PARAMS, World, WorldConfig
+from sim.world import PARAMS, Fleet, World, WorldConfig
 
 ORIGIN = GeoOrigin(40.85, 14.27, 0.0)
 
@@ -250,3 +251,54 @@ def test_physics_substeps_fly_as_far_as_an_exchange_every_step(port_block):
     p60, p120 = w60.truths[0].position_ned_m, w120.truths[0].position_ned_m
     assert p120[0] > 40.0  # it flew ~2 s at ~30 m/s
     assert abs(p60[0] - p120[0]) < 0.5 and abs(p60[2] - p120[2]) < 0.5
+
+
+def test_the_pipelined_world_flies_as_the_fleet_stepped_together(port_block):
+    # Over HIL the world steps each airframe and sends its next sensors before it steps the
+    # next airframe; the in-process Fleet steps them all together (sense, then advance). With
+    # the same answers (the responders' constant one) both fly the same, bit for bit.
+    base = port_block(3)
+    world, rs = fly(3, base, 2.0)
+    answer = world.links[0].latest
+    assert answer is not None and all(lk.latest is not None for lk in world.links)
+    ics = [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(3)]
+    fleet = Fleet(ORIGIN, ics, WindConfig(), 1, ParamStore(PARAMS), list(range(3)))
+    try:
+        sensed = []
+        while fleet.step_count < world.step_count:
+            sensed.append([imu for imu, _, _ in fleet.sense()])
+            fleet.advance([replace(answer, time_us=fleet.time_us)] * 3)
+            fleet.advance([None] * 3)  # SIM_RATE_HZ / SIM_HIL_HZ = 2 physics steps
+        assert fleet.step_count == world.step_count == 240
+        assert world.truths == fleet.truths  # the last exchange's (t = 238/120 s)
+        for i, r in enumerate(rs):
+            assert r.sensor_times == [s[i].time_us for s in sensed]
+    finally:
+        fleet.close()
+
+
+def test_each_airframe_is_sensed_and_sent_before_the_next_is_stepped(port_block):
+    # The pipelining itself, seen by recording the order of the world's calls (instrumented,
+    # not replaced): autopilot 0 gets its next sample while airframes 1 and 2 are still to step.
+    base = port_block(3)
+    world = make_world(3, base)
+    assert world.fleet is not None
+    calls: list[tuple[str, int]] = []
+    advance_one = world.fleet.advance_one
+
+    def advance(i, control, steps=1):
+        calls.append(("step", i))
+        advance_one(i, control, steps)
+
+    world.fleet.advance_one = advance  # type: ignore[method-assign]
+    for i, lk in enumerate(world.links):
+        def send(imu, gps, truth, _send=lk.send, i=i):
+            calls.append(("send", i))
+            _send(imu, gps, truth)
+
+        lk.send = send  # type: ignore[method-assign]
+    serve(world, [0, 1, 2], base, 0.05)  # 6 physics steps: 3 exchanges
+    first = [("send", 0), ("send", 1), ("send", 2)]
+    per_step = [("step", 0), ("send", 0), ("step", 1), ("send", 1), ("step", 2), ("send", 2)]
+    last = [("step", 0), ("step", 1), ("step", 2)]  # the run's last: no sensors left unanswered
+    assert calls == first + per_step * 2 + last
