@@ -41,19 +41,17 @@ class WorldFaults:
         """What was injected and when (simulated s), for the world's report."""
 
     def apply(self, t_s: float, airframes: Sequence[Airframe],
-              suites: Sequence[SensorSuite], ids: Sequence[int] | None = None,
-              only: int | None = None) -> None:
+              suites: Sequence[SensorSuite], ids: Sequence[int] | None = None) -> None:
         """Start and end the faults due at ``t_s`` (called before the step's sensors).
 
         ``ids``: the aircraft id of each airframe, when this world owns only a share of the swarm
-        (default 0..n-1); faults on aircraft of other worlds are theirs. ``only``: the index of
-        the one airframe to act on (the world senses its airframes one by one).
+        (default 0..n-1); faults on aircraft of other worlds are theirs.
         """
         index = {u: k for k, u in enumerate(range(len(airframes)) if ids is None else ids)}
         for a in self._faults:
             f = a.spec
             k = index.get(f.aircraft)
-            if k is None or (only is not None and k != only):
+            if k is None:
                 continue
             if not a.started and t_s >= f.time_s - 1e-9:
                 a.started = True

@@ -154,46 +154,31 @@ class Fleet:
 
     def sense(self) -> list[tuple[ImuSample, GpsFix | None, TruthState | None]]:
         """Every airframe's sensor frames for this step (truth only on SIM_TRUTH_HZ steps)."""
-        return [self.sense_one(i) for i in range(len(self.airframes))]
-
-    def sense_one(self, i: int, step: int | None = None
-                  ) -> tuple[ImuSample, GpsFix | None, TruthState | None]:
-        """Airframe i's sensor frames at physics step ``step`` (default: the fleet's), which
-        it must have reached: the world's pipelined exchange senses each airframe as soon as
-        it has been advanced (:meth:`advance_one`), before the others are."""
-        k = self.step_count if step is None else step
-        send_truth = bool(self._truth_every) and k % self._truth_every == 0
-        af = self.airframes[i]
-        truth = af.truth() if i not in self.wrecked else None
-        if truth is None or af.diverged:
-            if i not in self.wrecked:
-                t_s = k * self.dt_s
-                self.wrecked[i] = {"step": k, "time_s": t_s}
-                log.error("airframe %d: physics diverged (non-finite JSBSim state) at "
-                          "t = %.2f s: held at its last finite state from now on", i, t_s)
-            truth = replace(self.truths[i], time_us=round(k * self.dt_s * 1e6))
-        self.truths[i] = truth
-        imu, gps = self.sensors[i].sample(truth)
-        return (imu, gps, truth if send_truth else None)
+        send_truth = bool(self._truth_every) and self.step_count % self._truth_every == 0
+        out = []
+        for i, (af, suite) in enumerate(zip(self.airframes, self.sensors, strict=True)):
+            truth = af.truth() if i not in self.wrecked else None
+            if truth is None or af.diverged:
+                if i not in self.wrecked:
+                    t_s = self.step_count * self.dt_s
+                    self.wrecked[i] = {"step": self.step_count, "time_s": t_s}
+                    log.error("airframe %d: physics diverged (non-finite JSBSim state) at "
+                              "t = %.2f s: held at its last finite state from now on", i, t_s)
+                truth = replace(self.truths[i], time_us=round(self.step_count * self.dt_s * 1e6))
+            self.truths[i] = truth
+            imu, gps = suite.sample(truth)
+            out.append((imu, gps, truth if send_truth else None))
+        return out
 
     def advance(self, controls: Sequence[ActuatorControls | None]) -> None:
         """Apply each airframe's answer (None keeps the last) and step physics by dt."""
-        for i, c in enumerate(controls):
-            self.advance_one(i, c)
-        self.step_count += 1
-
-    def advance_one(self, i: int, control: ActuatorControls | None, steps: int = 1) -> None:
-        """Apply airframe i's answer (None keeps the last) and step its physics ``steps`` dt,
-        the answer held over all of them; the fleet's clock (``step_count``) is the caller's to
-        move. The airframes share nothing, so stepping them one by one or together is the same.
-        """
-        if i in self.wrecked:
-            return
-        af = self.airframes[i]
-        if control is not None:
-            af.set_controls(control)
-        for _ in range(steps):
+        for i, (af, c) in enumerate(zip(self.airframes, controls, strict=True)):
+            if i in self.wrecked:
+                continue
+            if c is not None:
+                af.set_controls(c)
             af.step()
+        self.step_count += 1
 
     def close(self) -> None:
         for af in self.airframes:
@@ -234,6 +219,7 @@ class World:
         te = self.fleet._truth_every
         if te:
             self.fleet._truth_every = -(-te // self.substeps) * self.substeps
+        self._hold: list[ActuatorControls | None] = [None] * len(self.links)
         self.airframes = self.fleet.airframes
         self.sensors = self.fleet.sensors
         self._selector = selectors.DefaultSelector()
@@ -242,9 +228,6 @@ class World:
         self._truth_out: TruthSender | None = (
             TruthSender(config.truth_udp, self.ids) if config.truth_udp else None)
         self._faults = WorldFaults(config.faults)
-        self._primed = False
-        """The first sensors are out (step() sends each exchange's next ones)."""
-        self._answered: list[TruthState] | None = None
         self.lost: dict[int, dict[str, object]] = {}
         """Links left behind (SIM_LINK_LOSS = 1): no more sensors sent, no answer awaited."""
 
@@ -255,10 +238,8 @@ class World:
 
     @property
     def truths(self) -> list[TruthState]:
-        """Each airframe's truth at the last exchange answered (what its autopilot's answer
-        was computed from), as the world's step left it before it pipelined the next."""
         assert self.fleet is not None
-        return self._answered if self._answered is not None else self.fleet.truths
+        return self.fleet.truths
 
     def stop(self) -> None:
         """Ask the loop to finish the current step and return (signal handlers call this)."""
@@ -281,51 +262,25 @@ class World:
                 self._selector.register(lk.peer, selectors.EVENT_READ, i)
         log.info("all %d autopilots connected", len(self.links))
 
-    def step(self, last: bool = False) -> None:
-        """One lockstep exchange: every answer to the sensors out is awaited, then each airframe
-        in turn goes ``substeps`` dt forward (``step_count`` counts physics steps) and its next
-        sensors go out at once (not after the ``last`` step of a run: every sensor sample sent
-        is answered).
-
-        Pipelined: autopilot i computes its next answer while the world steps the airframes
-        after i, instead of every autopilot waiting for the whole fleet to be stepped and
-        sensed. The exchange is the same lockstep (each airframe is stepped with its answer to
-        the previous sensors, every answer is in before any airframe moves on), so a run is the
-        same, bit for bit: the airframes share nothing. The first call sends the first sensors.
-        """
-        fleet = self.fleet
-        assert fleet is not None
-        if not self._primed:
-            self._primed = True
-            t_s = fleet.time_us / 1e6
-            for i in range(len(self.links)):
-                self._sense_send(i, t_s, fleet.step_count)
-        self._await_replies(fleet.time_us)
-        # What the step's answers were computed from, for on_step callbacks and the goal check
-        # (the fleet's own truths move on airframe by airframe below).
-        self._answered = list(fleet.truths)
-        nxt = fleet.step_count + self.substeps
-        t_s = (nxt * 1_000_000 // fleet.rate_hz) / 1e6  # as fleet.time_us will read
-        for i, lk in enumerate(self.links):
-            fleet.advance_one(i, lk.latest, self.substeps)
-            if not last:
-                self._sense_send(i, t_s, nxt)
-        fleet.step_count = nxt
-        self._primed = not last
-
-    def _sense_send(self, i: int, t_s: float, step: int) -> None:
-        """Airframe i's faults due at ``t_s``, then its sensors at ``step`` out on its link."""
+    def step(self) -> None:
+        """One lockstep exchange: sensors out, every answer in, physics forward by
+        ``substeps`` dt (``step_count`` counts physics steps)."""
         assert self.fleet is not None
-        fleet = self.fleet
-        self._faults.apply(t_s, fleet.airframes, fleet.sensors, self.ids, only=i)
-        imu, gps, truth = fleet.sense_one(i, step)
-        if i not in self.lost:
-            try:
-                self.links[i].send(imu, gps, truth)
-            except SimError as exc:
-                self._lose(i, str(exc))
-        if truth is not None and self._truth_out is not None:
-            self._truth_out.send(i, truth)
+        now_us = self.fleet.time_us
+        self._faults.apply(now_us / 1e6, self.fleet.airframes, self.fleet.sensors, self.ids)
+        sensed = self.fleet.sense()
+        for i, (lk, (imu, gps, truth)) in enumerate(zip(self.links, sensed, strict=True)):
+            if i not in self.lost:
+                try:
+                    lk.send(imu, gps, truth)
+                except SimError as exc:
+                    self._lose(i, str(exc))
+            if truth is not None and self._truth_out is not None:
+                self._truth_out.send(i, truth)
+        self._await_replies(now_us)
+        self.fleet.advance([lk.latest for lk in self.links])
+        for _ in range(self.substeps - 1):
+            self.fleet.advance(self._hold)  # None: the answer holds until the next exchange
 
     def _lose(self, i: int, reason: str) -> None:
         """Leave link i behind (SIM_LINK_LOSS = 1), or stop the world with the reason."""
@@ -399,9 +354,7 @@ class World:
             speed = self.config.speed
             goal = self.config.stop_at_goal
             while self.step_count < n_steps and not self._stop:
-                nxt = self.step_count + self.substeps
-                self.step(last=nxt >= n_steps or (self._stop_step is not None
-                                                   and nxt >= self._stop_step))
+                self.step()
                 if self.step_count % self.rate_hz == 0:
                     report.wall_at_s.append(self._wall())
                 if goal is not None and self._goal_stop(report, goal):

@@ -253,10 +253,10 @@ def test_physics_substeps_fly_as_far_as_an_exchange_every_step(port_block):
     assert abs(p60[0] - p120[0]) < 0.5 and abs(p60[2] - p120[2]) < 0.5
 
 
-def test_the_pipelined_world_flies_as_the_fleet_stepped_together(port_block):
-    # Over HIL the world steps each airframe and sends its next sensors before it steps the
-    # next airframe; the in-process Fleet steps them all together (sense, then advance). With
-    # the same answers (the responders' constant one) both fly the same, bit for bit.
+def test_the_world_over_hil_flies_as_the_fleet_stepped_in_process(port_block):
+    # The world over TCP HIL and the in-process Fleet (sense, then advance, as tests/sitl and
+    # the benchmarks drive it), given the same answers (the responders' constant one), fly the
+    # same, bit for bit: sensor times, sub-steps and truths.
     base = port_block(3)
     world, rs = fly(3, base, 2.0)
     answer = world.links[0].latest
@@ -276,29 +276,3 @@ def test_the_pipelined_world_flies_as_the_fleet_stepped_together(port_block):
     finally:
         fleet.close()
 
-
-def test_each_airframe_is_sensed_and_sent_before_the_next_is_stepped(port_block):
-    # The pipelining itself, seen by recording the order of the world's calls (instrumented,
-    # not replaced): autopilot 0 gets its next sample while airframes 1 and 2 are still to step.
-    base = port_block(3)
-    world = make_world(3, base)
-    assert world.fleet is not None
-    calls: list[tuple[str, int]] = []
-    advance_one = world.fleet.advance_one
-
-    def advance(i, control, steps=1):
-        calls.append(("step", i))
-        advance_one(i, control, steps)
-
-    world.fleet.advance_one = advance  # type: ignore[method-assign]
-    for i, lk in enumerate(world.links):
-        def send(imu, gps, truth, _send=lk.send, i=i):
-            calls.append(("send", i))
-            _send(imu, gps, truth)
-
-        lk.send = send  # type: ignore[method-assign]
-    serve(world, [0, 1, 2], base, 0.05)  # 6 physics steps: 3 exchanges
-    first = [("send", 0), ("send", 1), ("send", 2)]
-    per_step = [("step", 0), ("send", 0), ("step", 1), ("send", 1), ("step", 2), ("send", 2)]
-    last = [("step", 0), ("step", 1), ("step", 2)]  # the run's last: no sensors left unanswered
-    assert calls == first + per_step * 2 + last
