@@ -34,9 +34,14 @@ def render(results: Path) -> str:
         mod = importlib.import_module(f"bench_{name}")
         m = cur["machine"]
         out.append(mod.markdown(cur["result"], prev["result"] if prev else None))
+        # Where "previous" ran matters as much as when: a run on another machine is no A/B.
+        pm = prev.get("machine", {}) if prev else {}
+        before = (f" Previous figures: {pm['date']} on {pm['cpu']} ({pm['cores']} cores), commit "
+                  f"{pm['commit']}." if pm else "")
         out.append(f"\n_Measured {m['date']} on {m['cpu']} ({m['cores']} cores), Python "
-                   f"{m['python']}, commit {m['commit']}{', quick run' if cur['quick'] else ''}. "
-                   f"Reproduce: `make bench` or `.venv/bin/python bench/run.py {name}`._\n")
+                   f"{m['python']}, commit {m['commit']}{', quick run' if cur['quick'] else ''}."
+                   f"{before} Reproduce: `make bench` or "
+                   f"`.venv/bin/python bench/run.py {name}`._\n")
     return "\n".join(out)
 
 
