@@ -352,14 +352,13 @@ class AutopilotProcess:
                 self.now_us = msg.time_us
                 controls, frames = self.ap.on_sensor(msg)
                 if self._companion_due(frames):
-                    self.links.send(frames)
+                    self.links.send(frames)  # the state must reach the companion first
                     self._await_companion(msg.time_us)
-                    self._sock.sendall(self.hil.encode(controls))
-                else:
-                    # The answer first: the world (and the whole swarm's lockstep) waits for it,
-                    # the telemetry's receivers do not.
-                    self._sock.sendall(self.hil.encode(controls))
-                    self.links.send(frames)
+                    frames = []
+                # Otherwise the answer first: the world (and the whole swarm's lockstep) waits
+                # for it, the telemetry's receivers do not.
+                self._sock.sendall(self.hil.encode(controls))
+                self.links.send(frames)
         self.ap.stats.hil_bad_frames = self.hil.stats.bad_frames
         return True
 

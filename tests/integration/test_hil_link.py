@@ -21,8 +21,13 @@ from sim.world import PARAMS, Fleet, World, WorldConfig
 ORIGIN = GeoOrigin(40.85, 14.27, 0.0)
 
 
+def initials(n: int) -> list[InitialCondition]:
+    """n aircraft abreast, 200 m apart, level at 300 m and 30 m/s."""
+    return [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(n)]
+
+
 def make_world(n: int, base: int, seed: int = 1, **params: float) -> World:
-    ics = [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(n)]
+    ics = initials(n)
     store = ParamStore(PARAMS, {"SIM_CONN_TMO_S": 10.0, "SIM_REPLY_TMO_S": 2.0, **params})
     return World(WorldConfig(ORIGIN, ics, seed=seed, base_port=base, params=store))
 
@@ -189,7 +194,7 @@ def test_a_world_owning_a_share_of_the_swarm_is_that_share_of_the_whole_world(po
     # same ports, same seeds, so byte for byte the same sensor streams as in one world.
     base = port_block(3)
     _, whole = fly(3, base, 1.0)
-    ics = [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(3)]
+    ics = initials(3)
     store = ParamStore(PARAMS, {"SIM_CONN_TMO_S": 10.0, "SIM_REPLY_TMO_S": 2.0})
     truth = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     truth.bind(("127.0.0.1", 0))
@@ -213,7 +218,7 @@ def test_a_world_owning_a_share_of_the_swarm_is_that_share_of_the_whole_world(po
 def test_the_goal_world_sets_the_stop_step_of_the_others(port_block, tmp_path):
     base = port_block(2)
     stop_file = str(tmp_path / "stop_at.json")
-    ics = [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(2)]
+    ics = initials(2)
     # An exchange every physics step, so that the steps counted below are exchanges too.
     store = ParamStore(PARAMS, {"SIM_CONN_TMO_S": 10.0, "SIM_REPLY_TMO_S": 2.0,
                                 "SIM_HIL_HZ": 120})
@@ -261,8 +266,7 @@ def test_the_world_over_hil_flies_as_the_fleet_stepped_in_process(port_block):
     world, rs = fly(3, base, 2.0)
     answer = world.links[0].latest
     assert answer is not None and all(lk.latest is not None for lk in world.links)
-    ics = [InitialCondition((0.0, 200.0 * i, -300.0), 0.0, 30.0) for i in range(3)]
-    fleet = Fleet(ORIGIN, ics, WindConfig(), 1, ParamStore(PARAMS), list(range(3)))
+    fleet = Fleet(ORIGIN, initials(3), WindConfig(), 1, ParamStore(PARAMS), list(range(3)))
     try:
         sensed = []
         while fleet.step_count < world.step_count:
