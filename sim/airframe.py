@@ -89,6 +89,11 @@ TURBULENCE_TYPES = {"none": 0, "milspec": 3, "tustin": 4}  # JSBSim FGWinds::tTy
 TRIM_MODES = {"level": 1, "turn": 5, "ground": 2}  # JSBSim TrimMode: tFull, tTurn, tGround
 
 # State read in truth(), in this order: one cached property node each (faster than fdm[path]).
+MAX_ALT_M = 1.0e5
+"""Beyond this altitude (above or below sea level) an airframe's physics has diverged."""
+MAX_SPEED_M_S = 1.0e3
+"""Beyond this true airspeed an airframe's physics has diverged."""
+
 _TRUTH_PROPS = (
     "position/lat-geod-deg",
     "position/long-gc-deg",
@@ -382,7 +387,11 @@ class Airframe:
         ) = raw = tuple(map(_get_double, self._nodes))
         # Every field below derives from these: one sum tells whether JSBSim's state is still
         # numbers (it went NaN once, a dead autopilot's airframe in the ground: see Fleet).
-        self.diverged = not math.isfinite(sum(raw))
+        # Finite is not enough: once a dead autopilot's airframe went so far that its altitude
+        # in millimetres overflowed MAVLink's int32 (the world died encoding it). Nothing that
+        # flies is 100 km up or down, nor past Mach 3.
+        self.diverged = not (math.isfinite(sum(raw)) and abs(alt) < MAX_ALT_M
+                             and abs(vt) * FT < MAX_SPEED_M_S)
         g = FT / mass_slug  # lbf / slug = ft/s^2 -> m/s^2
         # positional, in the field order _fast_constructor checked (see _new_truth_state)
         return _new_truth_state(

@@ -9,6 +9,7 @@ from autopilot.dmpc.mpc import (
 )
 from autopilot.dmpc.mpc import (
     DMPCConfig,
+    KeepOut,
     MPCResult,
     TubeMPC,
     condensed_hessians,
@@ -44,7 +45,7 @@ from autopilot.dmpc.tube import (
 )
 
 __all__ = [
-    "PARAMS", "SOLVER_NAMES", "DMPCConfig", "DaqpSolver", "MPCResult", "NominalModel",
+    "PARAMS", "SOLVER_NAMES", "DMPCConfig", "DaqpSolver", "KeepOut", "MPCResult", "NominalModel",
     "ProxsuiteSolver", "QPProblem", "QPResult", "QPSolver", "QpsolversSolver", "RPISet",
     "ReferenceConfig", "ReferenceGain", "ReferenceState", "ReferenceWindow", "SolveStatus",
     "StateReference", "Tube", "TubeConfig", "TubeMPC", "condensed_hessians", "design_tube",

@@ -24,6 +24,11 @@ Constraints (all linear, all support-function based, see :mod:`autopilot.dmpc.tu
 * (15c) x(t) - x^(t) in eps, through the outer polytope of eps on :func:`facet_directions`.
 * (15d) |C (x^_j - x~_j)| <= Delta_z componentwise, j = 1..N-1.
 * (15e) x^_N - x~_N in kappa * eps (read as the terminal condition of Mayne et al., as NOTES.md).
+* Keep-out (ours, docs/dmpc.md): circles the nominal positions stay out of (the obstacles, grown
+  by the aircraft's radius and delta_i), as half-planes ``n_j . (p^_j - c_j) >= r`` with ``n_j``
+  from the circle's centre to x~_j. Added lazily: only when the plan solved without them enters
+  a circle is the QP solved again with the rows of the steps that can reach it; when that one is
+  infeasible, the plan without them stands (counted).
 
 Applied input (19): ``u = u^(t|t) + K (x(t) - x^(t))``, clipped into U as a last guard.
 """
@@ -31,7 +36,7 @@ Applied input (19): ``u = u^(t|t) + K (x(t) - x^(t))``, clipped into U as a last
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -164,6 +169,10 @@ class MPCResult:
         Labels of the active constraints (see :attr:`TubeMPC.constraint_labels`).
     cost : float or None
         Value of the cost (15) of the optimal plan.
+    keep_out_rows : int
+        Keep-out rows in the QP that gave the plan: 0 when the plan solved without them stays
+        out of every circle (or when none were given), -1 when it does not and the QP with
+        them was infeasible (the plan without them is applied).
     """
 
     applied_u: FloatArray
@@ -177,6 +186,48 @@ class MPCResult:
     iterations: int | None
     active: tuple[str, ...]
     cost: float | None
+    keep_out_rows: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class KeepOut:
+    """A circle the nominal positions x^(t+1..t+N) keep out of (planar NE, metres, seconds).
+
+    Its centre moves at constant velocity from ``centre_ne_m`` at the step's time t, unless
+    ``track_ne_m`` gives the centre at every step. Plain floats: most steps only check the
+    plan against it, and that costs less than building arrays would.
+
+    Attributes
+    ----------
+    centre_ne_m : tuple of float
+        Centre at time t.
+    velocity_ne_m_s : tuple of float
+        Centre's velocity.
+    radius_m : float
+        Radius the aircraft's nominal position stays outside of (the obstacle's radius grown
+        by every margin wanted: the aircraft's radius, delta_i).
+    track_ne_m : ndarray, optional
+        ``(N+1, 2)``: the centre at step ``j`` (time ``t + j tau``), for a centre that does not
+        move at constant velocity.
+    """
+
+    centre_ne_m: tuple[float, float]
+    velocity_ne_m_s: tuple[float, float]
+    radius_m: float
+    track_ne_m: FloatArray | None = None
+
+    def centres(self, n: int, tau: float) -> FloatArray:
+        """``(n+1, 2)``: the centre at steps ``0..n``."""
+        if self.track_ne_m is not None:
+            return np.asarray(self.track_ne_m, dtype=float).reshape(n + 1, 2)
+        j = tau * np.arange(n + 1)[:, None]
+        return np.array(self.centre_ne_m, dtype=float) + j * np.array(self.velocity_ne_m_s,
+                                                                        dtype=float)
+
+
+KEEP_OUT_TOL_M = 0.05
+"""How far inside a keep-out circle a plan may be (rounding, the solver's tolerance) before
+the QP is solved again with the circle's rows."""
 
 
 def half_directions(m: int) -> FloatArray:
@@ -284,6 +335,17 @@ class TubeMPC:
         else:
             self.solver = solver
         self._build()
+        # The keep-out QP has rows that change every step: a workspace of its own, so the
+        # plain QP's (set up once) is kept.
+        try:
+            self._keep_solver: QPSolver = make_solver(self.solver.name, clock, persistent=False) \
+                if clock is not None else make_solver(self.solver.name, persistent=False)
+        except ValueError:  # a back end not made by name: share it
+            self._keep_solver = self.solver
+        self.keep_out_solves = 0
+        """Steps whose plan needed the keep-out rows."""
+        self.keep_out_failures = 0
+        """Of those, the ones whose QP with the rows was infeasible or failed."""
         self._plan: tuple[FloatArray, FloatArray] | None = None  # (x_hat, u_hat)
         self._zset: tuple[FloatArray, list[tuple[float, float, float, bool]]] | None = None
         """(G, its rows as (g0, g1, constant part of g, a speed row?)) of
@@ -401,6 +463,11 @@ class TubeMPC:
                                                    .reshape(n, NU))))
         self._M = np.ascontiguousarray(np.column_stack(cols))
         self._ny, self._nf = ny, self._H.shape[0]
+        # Rows of Ly giving the nominal position deviations C d_j, j = 1..N: (N, 2, nf).
+        self._Ly_pos = np.ascontiguousarray(np.stack(
+            [Lz[[j * NX, j * NX + 2]] for j in range(1, n + 1)]))
+        # Box (15d) reach: how far x^_j can be from x~_j (the terminal set is smaller).
+        self._reach_m = math.sqrt(2.0) * cfg.dz
         self._F: FloatArray | None = None
         """``_M`` composed with the reference layer's map (:meth:`bind_reference`)."""
         # Read-only: the solver keeps its factorisation while it is handed the same objects.
@@ -478,7 +545,7 @@ class TubeMPC:
 
     def step(
         self, x_measured: ArrayLike, x_ref_window: ArrayLike, u_ref_window: ArrayLike,
-        source: FloatArray | None = None,
+        source: FloatArray | None = None, keep_out: Sequence[KeepOut] = (),
     ) -> MPCResult:
         """One outer step: solve (15), apply (19); on any failure fall back, never raise.
 
@@ -494,6 +561,8 @@ class TubeMPC:
             The reference layer's input the window was made from
             (``ReferenceWindow.source``), for the product of :meth:`bind_reference`; it
             must be the one that gave ``x_ref_window`` and ``u_ref_window``.
+        keep_out : sequence of KeepOut
+            Circles the plan keeps out of (see the module docstring).
 
         Returns
         -------
@@ -514,14 +583,83 @@ class TubeMPC:
             yoff = np.zeros(0)
         if res.status is SolveStatus.OPTIMAL and res.solution is not None:
             out = self._from_solution(x, xr, ur, res, yoff)
+            if out is not None and keep_out:
+                out = self._keep_out(x, xr, ur, prob, yoff, out, keep_out)
             if out is not None:
                 self.consecutive_fallbacks = 0
                 return out
             res = replace(res, status=SolveStatus.FAILED, solution=None)
         return self._fallback(x, xr, ur, res)
 
+    def _keep_out(
+        self, x: FloatArray, xr: FloatArray, ur: FloatArray, prob: QPProblem, yoff: FloatArray,
+        out: MPCResult, keep: Sequence[KeepOut],
+    ) -> MPCResult:
+        """``out`` if its plan stays out of every circle of ``keep``, else the plan of the QP
+        with a half-plane for every step that can reach a circle (``out`` again, marked, when
+        that QP has no solution). A circle with a non-finite number is left out."""
+        n, tau = self.N, self.config.tau
+        # x^_1..x^_N positions as one flat list of plain floats: x1, y1, x2, y2, ...
+        flat: list[float] = out.x_hat[1:, ::2].ravel().tolist()
+        good = []
+        inside = False
+        for k in keep:
+            (cx, cy), (vx, vy), r = k.centre_ne_m, k.velocity_ne_m_s, k.radius_m
+            if not math.isfinite(cx + cy + vx + vy + r):
+                continue
+            good.append(k)
+            if inside:
+                continue
+            if k.track_ne_m is not None:
+                cs = k.centres(n, tau)[1:]
+                d2 = float((np.square(cs - np.reshape(flat, (n, 2))).sum(axis=1)).min())
+                inside = not math.sqrt(d2) - r >= -KEEP_OUT_TOL_M  # NaN counts as inside
+                continue
+            lim = (r - KEEP_OUT_TOL_M) ** 2
+            sx, sy = vx * tau, vy * tau
+            ox, oy = cx, cy
+            for j in range(n):
+                ox += sx
+                oy += sy
+                dx = flat[2 * j] - ox
+                dy = flat[2 * j + 1] - oy
+                if dx * dx + dy * dy < lim:
+                    inside = True
+                    break
+        if not inside:
+            return out
+        self.keep_out_solves += 1
+        c = np.stack([k.centres(n, tau)[1:] for k in good])  # (k, N, 2), steps 1..N
+        radii = np.array([k.radius_m for k in good])
+        # The rows: the steps whose x~_j is within the box's reach of a circle, the normal
+        # from the centre to x~_j (x~ lies on the way round; the plan is pushed out along it).
+        ref = xr[1:, ::2]
+        d = ref - c
+        dist = np.hypot(d[..., 0], d[..., 1])
+        hs, js = np.nonzero((dist < radii[:, None] + self._reach_m) & (dist > 1e-6))
+        nrm = d[hs, js] / dist[hs, js, None]  # (m, 2)
+        G = np.einsum("mi,mif->mf", nrm, self._Ly_pos[js])
+        pos_off = yoff[: (n + 1) * NX].reshape(n + 1, NX)[1:, ::2]  # C yoff_j
+        lo = radii[hs] + np.einsum("mi,mi->m", nrm, c[hs, js] - ref[js] - pos_off[js])
+        big = QPProblem(H=prob.H, f=prob.f, A=np.vstack([prob.A, G]),
+                        lo=np.concatenate([prob.lo, lo]),
+                        hi=np.concatenate([prob.hi, np.full(len(lo), np.inf)]))
+        res = self._keep_solver.solve(big)
+        got = None
+        if res.status is SolveStatus.OPTIMAL and res.solution is not None:
+            labels = self.constraint_labels + tuple(
+                f"keep_out[h={h},j={j + 1}]" for h, j in zip(hs.tolist(), js.tolist(),
+                                                            strict=True))
+            got = self._from_solution(x, xr, ur, res, yoff, labels)
+        if got is None:
+            self.keep_out_failures += 1
+            return replace(out, keep_out_rows=-1)
+        return replace(got, keep_out_rows=len(lo),
+                       solve_time_s=out.solve_time_s + got.solve_time_s)
+
     def _from_solution(
-        self, x: FloatArray, xr: FloatArray, ur: FloatArray, res: QPResult, yoff: FloatArray
+        self, x: FloatArray, xr: FloatArray, ur: FloatArray, res: QPResult, yoff: FloatArray,
+        labels: tuple[str, ...] | None = None,
     ) -> MPCResult | None:
         assert res.solution is not None
         n = self.N
@@ -541,7 +679,8 @@ class TubeMPC:
             applied_u=u, x_hat0=x_hat[0].copy(), u_hat=u_hat, x_hat=x_hat,
             status=SolveStatus.OPTIMAL, solve_time_s=res.solve_time_s, fallback=False,
             qp_status=res.status, iterations=res.iterations,
-            active=tuple(self.constraint_labels[i] for i in res.active), cost=cost)
+            active=tuple((labels or self.constraint_labels)[i] for i in res.active),
+            cost=cost)
 
     def _propagate(self, x0: FloatArray, us: FloatArray) -> FloatArray:
         xs = np.zeros((len(us) + 1, NX))
@@ -601,6 +740,7 @@ class TubeMPC:
         self._shifts = 0
         self.consecutive_fallbacks = 0
         self.solver.reset()
+        self._keep_solver.reset()
 
     # -- for the reference generator --------------------------------------------------------
 

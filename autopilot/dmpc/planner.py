@@ -123,6 +123,45 @@ class DmpcPlanner:
         s = min(1.0, self.cfg.a_max * self.tau / (2.0 * max(speed_m_s, 1e-3)))
         return 0.9 * min(self.wcfg.max_turn_rad, 2.0 * math.asin(s))
 
+    def keep_out(self, t_s: float, x: np.ndarray, obstacles: Sequence[Obstacle]
+                 ) -> list[mpc_mod.KeepOut]:
+        """The obstacles the MPC's plan keeps out of (:class:`~autopilot.dmpc.mpc.KeepOut`),
+        each grown by the aircraft's radius and delta_i as layer 1 keeps its points out of it;
+        only those the plan can reach within the horizon (none for a non-finite state).
+
+        Layer 1 keeps each new reference point out, but the reference layer's x~ follows the
+        points with an LQ lag and cuts the corners between them: measured 4.8 m inside an
+        obstacle where the points were 20.6 m out (docs/reliability.md). The MPC tracks x~."""
+        px, py = float(x[0]), float(x[2])
+        out: list[mpc_mod.KeepOut] = []
+        if not (math.isfinite(px) and math.isfinite(py)):
+            return out
+        horizon_s = self.N * self.tau
+        reach = horizon_s * self.cfg.v_max + math.sqrt(2.0) * self.cfg.dz
+        grow = self.wcfg.r_uav_m + self.wcfg.delta_m
+        for ob in obstacles:
+            if not ob.radius_m >= 0.0:
+                continue  # layer 1 reports a bad obstacle (its notes); nothing to keep out of
+            r = ob.radius_m + grow
+            if ob.track_ne_m:
+                if not ref_mod._finite(ob.centre_ne_m, ob.time_s, ob.track_speed_m_s,
+                                       ob.track_ne_m):
+                    continue
+                track = np.array([ref_mod.obstacle_centre(ob, t_s + j * self.tau)
+                                  for j in range(self.N + 1)])
+                if float(np.hypot(*(track - (px, py)).T).min()) <= r + reach:
+                    c0 = (float(track[0][0]), float(track[0][1]))
+                    out.append(mpc_mod.KeepOut(c0, (0.0, 0.0), r, track))
+                continue
+            (cx, cy), (vx, vy) = ob.centre_ne_m, ob.velocity_ne_m_s
+            age = max(0.0, t_s - ob.time_s)
+            cx, cy = float(cx) + float(vx) * age, float(cy) + float(vy) * age
+            # False for a NaN anywhere (centre, velocity, radius, time): such an obstacle is
+            # left out here as layer 1 leaves it out.
+            if math.hypot(cx - px, cy - py) <= r + reach + math.hypot(vx, vy) * horizon_s:
+                out.append(mpc_mod.KeepOut((cx, cy), (float(vx), float(vy)), r))
+        return out
+
     def target(self, goal_ne_m: Sequence[float] | None, neighbours: Sequence[NeighbourPlan],
                formation: Formation | None) -> tuple[np.ndarray, np.ndarray] | None:
         """Where this aircraft should head: its slot behind the leader's plan (position and
@@ -206,7 +245,8 @@ class DmpcPlanner:
         self.window.append(self.gen.z_prev.copy())
         z = np.array(self.window)
         ref = self.sref.step(z)
-        res = self.mpc.step(x, ref.x, ref.u, ref.source)
+        res = self.mpc.step(x, ref.x, ref.u, ref.source,
+                            keep_out=self.keep_out(t_s, x, obstacles) if obstacles else ())
         self.window.popleft()
         self.steps += 1
         u = res.applied_u
@@ -240,6 +280,7 @@ class DmpcPlanner:
             waypoint_solve_s=float(wp.solve_time_s), mpc_solve_s=float(res.solve_time_s),
             step_s=float(elapsed), fallbacks=self.fallbacks, neighbours=len(neighbours),
             stale_neighbours=stale, formation_error_m=_finite(form_err),
+            keep_out_rows=res.keep_out_rows,
         )
         return PlannerStep((float(u[0]), float(u[1])), plan, status, wp, res)
 

@@ -192,11 +192,17 @@ def _bad_data(problem: QPProblem, name: str, t0: float, clock: Clock) -> QPResul
 
 @dataclass
 class DaqpSolver:
-    """Persistent DAQP workspace (``daqp.Model``): setup once, then update f and bounds."""
+    """Persistent DAQP workspace (``daqp.Model``): setup once, then update f and bounds.
+
+    With ``persistent=False`` every solve is one ``daqp.solve`` call and nothing is kept: for
+    QPs whose rows change from one solve to the next (the waypoint QP's soft stage, the tube
+    MPC's keep-out rows), where setting up a workspace to compare and keep cost ~9x the solve
+    (48 against 5 us for three unknowns and 20 rows, measured)."""
 
     clock: Clock = time.perf_counter
     settings: dict[str, float] = field(default_factory=dict)
     name: str = "daqp"
+    persistent: bool = True
 
     def __post_init__(self) -> None:
         self.reset()
@@ -229,6 +235,8 @@ class DaqpSolver:
         known = problem.H is self._src[0] and problem.A is self._src[1]
         if not (problem.is_finite_vectors() if known else problem.is_finite()):
             return _bad_data(problem, self.name, t0, self.clock)
+        if not self.persistent:
+            return self._solve_once(daqp, problem, t0)
         try:
             if self._same_structure(problem):
                 assert self._f is not None and self._bu is not None and self._bl is not None
@@ -269,6 +277,24 @@ class DaqpSolver:
             self.reset()
         return _finish(problem, self.name, t0, self.clock, ok, exitflag == -1, x,
                        int(info.get("iterations", -1)), info.get("lam"),
+                       f"daqp exitflag {exitflag}")
+
+
+    def _solve_once(self, daqp: Any, problem: QPProblem, t0: float) -> QPResult:
+        try:
+            bu = np.minimum(np.maximum(problem.hi, -DAQP_INF), DAQP_INF)
+            bl = np.minimum(np.maximum(problem.lo, -DAQP_INF), DAQP_INF)
+            # Writable C buffers, as DAQP's Cython wants (the MPC's H and A are read-only).
+            x, _, exitflag, info = daqp.solve(
+                np.require(problem.H, np.float64, ("C", "W")),
+                np.require(problem.f, np.float64, ("C", "W")),
+                np.require(problem.A, np.float64, ("C", "W")), bu, bl,
+                np.zeros(problem.m, dtype=np.int32), **self.settings)
+        except Exception as exc:  # a back end must never take the controller down
+            return _finish(problem, self.name, t0, self.clock, False, False, None, None, None,
+                           f"daqp raised {exc!r}")
+        return _finish(problem, self.name, t0, self.clock, exitflag in (1, 2), exitflag == -1,
+                       x, int(info.get("iterations", -1)), info.get("lam"),
                        f"daqp exitflag {exitflag}")
 
 
@@ -590,14 +616,17 @@ SOLVER_NAMES: dict[int, str] = {
 """``DMPC_SOLVER`` parameter value -> back-end name."""
 
 
-def make_solver(name: str, clock: Clock = time.perf_counter) -> QPSolver:
+def make_solver(name: str, clock: Clock = time.perf_counter, *,
+                persistent: bool = True) -> QPSolver:
     """Back end by name: ``"daqp"``, ``"proxsuite"``, ``"qpsolvers:<solver>"`` or ``"exact2d"``
     (:class:`PlanarSolver`, two unknowns only: the reference layer's waypoint QP).
 
     Tolerances are set tight (1e-9) so that every back end agrees to 1e-6 on the solution.
+    ``persistent=False``: for QPs whose rows change every solve, DAQP without a workspace
+    (:class:`DaqpSolver`); the other back ends are the same either way.
     """
     if name == "daqp":
-        return DaqpSolver(clock=clock)
+        return DaqpSolver(clock=clock, persistent=persistent)
     if name == "proxsuite":
         return ProxsuiteSolver(clock=clock)
     if name == "exact2d":

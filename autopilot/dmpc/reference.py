@@ -748,8 +748,8 @@ class _Stages:
                 # The look-ahead rows (not the slice's two direction rows) with one slack,
                 # heavily penalised: the turn that comes closest to having the room.
                 if not self.soft_solvers:
-                    self.soft_solvers.append(make_solver("daqp") if self.cfg.solver == PLANAR
-                                             else self.sq.solver)
+                    self.soft_solvers.append(make_solver("daqp", persistent=False)
+                                             if self.cfg.solver == PLANAR else self.sq.solver)
                 got_s = _solve_soft(self.sq.P, self.sq.q, rows, extra, self.soft_solvers[0],
                                     self.sq.clock, self.soft_weight, self.d_hi)
                 if got_s is not None:
@@ -1063,8 +1063,8 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         mx, my = -math.sin(tang), math.cos(tang)  # m . r = cross(tangent, r) >= 0: right of it
         rows_look.add((-mx, -my), -(mx * hz.sx + my * hz.sy), f"look:{hz.label}")
 
-    # A fresh (stateless to the caller) back end per step: the rows change every step anyway.
-    solver = make_solver(cfg.solver)
+    # A fresh back end per step, keeping nothing between solves: the rows change every solve.
+    solver = make_solver(cfg.solver, persistent=False)
     sq = _StepQP(P, q, solver, qp_time, d_hi)
 
     has_obs = any(hz.is_obstacle for hz in hazards)

@@ -131,3 +131,6 @@ class DmpcStatus:
     stale_neighbours: int
     formation_error_m: float
     """Eq. (21) against the leader's last plan (NaN for the leader)."""
+    keep_out_rows: int = 0
+    """Obstacle rows the tube MPC's plan needed this step (0: none, its plan stayed clear;
+    -1: its QP with them was infeasible and the plan without them was applied)."""

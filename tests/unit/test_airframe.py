@@ -303,10 +303,13 @@ def test_truth_matches_the_geo_projection_and_constructor_exactly():
     a.close()
 
 
-def test_a_diverged_airframe_is_held_and_the_fleet_flies_on():
+@pytest.mark.parametrize("fault", ["nan_elevator", "altitude_overflow"])
+def test_a_diverged_airframe_is_held_and_the_fleet_flies_on(fault):
     """A JSBSim state gone NaN (seen once: a dead autopilot's airframe flown into the ground on
     its last commands; not reproducible on demand, so forced here with a NaN elevator command
-    written into JSBSim itself) is held at its last finite state, logged and counted, and its
+    written into JSBSim itself), or finite but beyond anything that flies (seen once too: an
+    altitude whose millimetres overflow MAVLink's int32, the world died encoding it; forced by
+    writing JSBSim's altitude), is held at its last sane state, logged and counted, and its
     frames still encode; the other airframe flies on unchanged."""
     from autopilot.mavlink.codec import MavlinkCodec
     from autopilot.params import ParamStore
@@ -321,8 +324,10 @@ def test_a_diverged_airframe_is_held_and_the_fleet_flies_on():
     codec = MavlinkCodec(0, 51)
     try:
         for k in range(240):
-            if k == 60:
+            if k == 60 and fault == "nan_elevator":
                 f.airframes[1]._fdm["fcs/elevator-cmd-norm"] = math.nan  # the forced fault
+            elif k == 60:
+                f.airframes[1]._fdm["position/h-sl-ft"] = 1.0e10  # 3,048 km up
             ref.sense()
             for imu, gps, truth in f.sense():
                 for m in (imu, gps, truth):

@@ -12,6 +12,7 @@ from autopilot.dmpc import (
     PARAMS,
     SOLVER_NAMES,
     DMPCConfig,
+    KeepOut,
     QPProblem,
     ReferenceConfig,
     SolveStatus,
@@ -244,6 +245,18 @@ def test_solvers_agree_on_a_constrained_case():
     assert np.all(np.abs(ref.u_hat) <= TubeMPC(cfg).a_max_tight + 1e-7)
 
 
+def test_daqp_without_a_workspace_solves_as_the_persistent_one():
+    cfg = DMPCConfig(dz=20.0)
+    prob = TubeMPC(cfg).qp_problem(*constrained_case(cfg))
+    assert not prob.H.flags.writeable  # the MPC's own arrays, which DAQP may not write
+    a = make_solver("daqp").solve(prob)
+    b = make_solver("daqp", persistent=False).solve(prob)
+    assert a.status is b.status is SolveStatus.OPTIMAL
+    assert np.allclose(a.solution, b.solution, atol=1e-9) and a.active == b.active
+    bad = dataclasses.replace(prob, f=np.full_like(prob.f, np.nan))
+    assert make_solver("daqp", persistent=False).solve(bad).status is SolveStatus.FAILED
+
+
 @pytest.mark.parametrize("name", ["daqp", "proxsuite"])
 def test_persistent_solvers_warm_start_to_the_same_answers_as_cold(name):
     cfg = DMPCConfig(dz=20.0)
@@ -327,6 +340,90 @@ def test_infeasible_problem_falls_back_without_raising(name):
     assert np.allclose(sh.x_hat0, ok.x_hat[1])
     assert mpc.fallback_count == 2
     assert mpc.step(xr[0], xr, ur).status is SolveStatus.OPTIMAL
+
+
+# -- keep-out circles (ours: x~ cuts corners between layer 1's points) --------------------------
+
+
+def keep_out_case(cfg: DMPCConfig):
+    """A straight reference north at 35 m/s whose steps 8..12 pass 25 m inside a 60 m circle."""
+    xr, ur = windows(cfg, [0.0, 35.0, 0.0, 0.0], line(0, cfg.n, v=(35.0, 0.0)))
+    return xr[0].copy(), xr, ur, KeepOut((350.0, -35.0), (0.0, 0.0), 60.0)
+
+
+def plan_clearance(res, k: KeepOut, tau: float) -> float:
+    c = k.centres(len(res.x_hat) - 1, tau)[1:]
+    return float((np.hypot(*(res.x_hat[1:, ::2] - c).T) - k.radius_m).min())
+
+
+@pytest.mark.parametrize("name", ["daqp", "proxsuite"])
+def test_keep_out_pushes_the_plan_out_of_a_circle_the_reference_cuts(name):
+    cfg = DMPCConfig()
+    x, xr, ur, k = keep_out_case(cfg)
+    plain = TubeMPC(cfg, solver=name).step(x, xr, ur)
+    assert plain.status is SolveStatus.OPTIMAL and plain.keep_out_rows == 0
+    assert plan_clearance(plain, k, cfg.tau) < -20.0  # it tracks x~, 25 m inside
+    mpc = TubeMPC(cfg, solver=name)
+    res = mpc.step(x, xr, ur, keep_out=[k])
+    assert res.status is SolveStatus.OPTIMAL and not res.fallback
+    assert res.keep_out_rows > 0 and mpc.keep_out_solves == 1 and mpc.keep_out_failures == 0
+    assert plan_clearance(res, k, cfg.tau) >= -1e-4
+    assert any(a.startswith("keep_out[h=0,") for a in res.active), res.active
+    # The plan goes round on the side away from the centre (east), as x~ lies on that side.
+    assert float(res.x_hat[10, 2]) > float(plain.x_hat[10, 2]) + 20.0
+    # The plan is the nominal model's and its inputs stay in the tightened U.
+    m = double_integrator(cfg.tau)
+    assert np.allclose(res.x_hat[1:], res.x_hat[:-1] @ m.A.T + res.u_hat @ m.B.T, atol=1e-6)
+    assert np.all(np.abs(res.u_hat) <= mpc.a_max_tight + 1e-6)
+
+
+def test_keep_out_leaves_a_clear_plan_alone():
+    cfg = DMPCConfig()
+    x, xr, ur, k = keep_out_case(cfg)
+    far = KeepOut((350.0, -200.0), (0.0, 0.0), 60.0)
+    mpc = TubeMPC(cfg)
+    res = mpc.step(x, xr, ur, keep_out=[far])
+    plain = TubeMPC(cfg).step(x, xr, ur)
+    assert res.keep_out_rows == 0 and mpc.keep_out_solves == 0
+    assert np.array_equal(res.x_hat, plain.x_hat) and np.array_equal(res.applied_u,
+                                                                       plain.applied_u)
+
+
+def test_a_moving_circle_is_kept_out_of_where_it_will_be():
+    cfg = DMPCConfig()
+    x, xr, ur, _ = keep_out_case(cfg)
+    # Head-on at 30 m/s: where it is now, beyond the plan's end (x~_20 is 300 m from it);
+    # where it will be, 17 m over the path at step 15.
+    k = KeepOut((1000.0, -35.0), (-30.0, 0.0), 60.0)
+    still = KeepOut(k.centre_ne_m, (0.0, 0.0), k.radius_m)
+    plain = TubeMPC(cfg).step(x, xr, ur)
+    assert plan_clearance(plain, still, cfg.tau) > 200.0
+    assert plan_clearance(plain, k, cfg.tau) < -15.0
+    res = TubeMPC(cfg).step(x, xr, ur, keep_out=[k])
+    assert res.keep_out_rows > 0 and plan_clearance(res, k, cfg.tau) >= -1e-4
+
+
+def test_an_unreachable_keep_out_keeps_the_plain_plan_and_counts_it():
+    cfg = DMPCConfig()
+    x, xr, ur, _ = keep_out_case(cfg)
+    # The aircraft is 20 m inside a 420 m circle and flies at its centre: no plan gets out.
+    k = KeepOut((400.0, 0.0), (0.0, 0.0), 420.0)
+    mpc = TubeMPC(cfg)
+    res = mpc.step(x, xr, ur, keep_out=[k])
+    plain = TubeMPC(cfg).step(x, xr, ur)
+    assert res.status is SolveStatus.OPTIMAL and not res.fallback
+    assert res.keep_out_rows == -1 and mpc.keep_out_failures == 1
+    assert np.array_equal(res.applied_u, plain.applied_u)
+
+
+def test_a_non_finite_keep_out_circle_is_left_out():
+    cfg = DMPCConfig()
+    x, xr, ur, k = keep_out_case(cfg)
+    bad = KeepOut((float("nan"), 0.0), (0.0, 0.0), 60.0)
+    res = TubeMPC(cfg).step(x, xr, ur, keep_out=[bad])
+    assert res.status is SolveStatus.OPTIMAL and res.keep_out_rows == 0
+    both = TubeMPC(cfg).step(x, xr, ur, keep_out=[bad, k])
+    assert both.keep_out_rows > 0 and plan_clearance(both, k, cfg.tau) >= -1e-4
 
 
 def test_shifted_plan_expires_after_n_fallbacks():
