@@ -57,7 +57,8 @@ def lockstep(n: int, sim_s: float, base_port: int, repeats: int = 3) -> dict[str
 
 def run(quick: bool = False) -> dict[str, object]:
     sizes = [1, 5, 20, 50, 100]
-    out: dict[str, object] = {"jsbsim_alone_steps_per_s": jsbsim_alone(5 if quick else 20)}
+    out: dict[str, object] = {"jsbsim_alone_steps_per_s": jsbsim_alone(5 if quick else 20),
+                              "hil_hz": int({p.name: p.default for p in PARAMS}["SIM_HIL_HZ"])}
     out["lockstep"] = [
         lockstep(n, (5.0 if quick else 20.0) if n <= 5 else (2.0 if quick else 5.0), 31000 + 10 * i)
         for i, n in enumerate(sizes)
@@ -79,7 +80,8 @@ def markdown(res: dict, prev: dict | None) -> str:
         "## World: airframe steps per second (issue 2)",
         "",
         "The world with N JSBSim airframes at 120 Hz, each on its own TCP HIL link in lockstep "
-        "(default `SIM_HIL_HZ` = 60: one exchange per two physics steps) against a trivial "
+        f"(`SIM_HIL_HZ` = {res.get('hil_hz', 60)}: one exchange per "
+        f"{120 // int(res.get('hil_hz', 60))} physics steps) against a trivial "
         "responder process (`bench/hil_responder.py`) that answers every HIL_SENSOR at once. "
         "Target: 5 airframes at 120 Hz at least 50x real time on one core. Steps per second "
         "count physics steps.",

@@ -33,7 +33,7 @@ log = logging.getLogger("aeroswarm.sim")
 WORLD_PARAMS = (
     Param("SIM_RATE_HZ", 120, "Hz", 20, 1000,
           "Physics rate: JSBSim steps every airframe at this rate.", int),
-    Param("SIM_HIL_HZ", 60, "Hz", 20, 1000,
+    Param("SIM_HIL_HZ", 40, "Hz", 20, 1000,
           "HIL lockstep rate: one HIL_SENSOR per airframe and one answer awaited per exchange; "
           "physics runs SIM_RATE_HZ / SIM_HIL_HZ steps per exchange (must divide SIM_RATE_HZ).",
           int),

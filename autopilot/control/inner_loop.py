@@ -38,7 +38,7 @@ from autopilot.params import Param
 G_M_S2 = 9.80665
 
 PARAMS: tuple[Param, ...] = (
-    Param("FW_LOOP_HZ", 60.0, "Hz", 10.0, 400.0, "Inner-loop rate 1/tau_in"),
+    Param("FW_LOOP_HZ", 40.0, "Hz", 10.0, 400.0, "Inner-loop rate 1/tau_in"),
     Param("FW_AIRSPD_TRIM", 30.0, "m/s", 18.0, 46.0,
           "Trim airspeed: surface gains are scheduled by FW_AIRSPD_TRIM / V"),
     Param("FW_AIRSPD_MIN", 23.0, "m/s", 10.0, 40.0,

@@ -8,7 +8,7 @@ import threading
 import pytest
 
 from sim.errors import SimError
-from tests.integration.test_hil_link import Responder, make_world
+from tests.integration.test_hil_link import HIL_HZ, Responder, make_world
 
 
 def _run(base: int, duration_s: float, silent_after: dict[int, int], close: bool,
@@ -63,8 +63,8 @@ def test_a_lost_autopilot_is_named_and_left_behind(port_block, close):
     assert ("closed the link" in str(lost["reason"])) == close, lost
     # Lost right after its last answer; the others answered every exchange to the end.
     n = len(rs[0].sensor_times)
-    assert len(rs[1].sensor_times) == n and n >= 60
-    assert len(rs[2].sensor_times) in (20, 21) and lost["time_s"] < 0.5
+    assert len(rs[1].sensor_times) == n and n >= HIL_HZ  # 1 s of exchanges
+    assert len(rs[2].sensor_times) in (20, 21) and lost["time_s"] <= 21 / HIL_HZ
 
 
 def test_without_sim_link_loss_the_world_stops_and_names_it(port_block):

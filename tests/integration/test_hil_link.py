@@ -19,6 +19,11 @@ from sim.errors import LinkTimeout, SimError
 from sim.world import PARAMS, Fleet, World, WorldConfig
 
 ORIGIN = GeoOrigin(40.85, 14.27, 0.0)
+_DEFAULTS = {p.name: p.default for p in PARAMS}
+HIL_HZ = int(_DEFAULTS["SIM_HIL_HZ"])
+"""The default lockstep rate: exchanges per simulated second."""
+SUB = int(_DEFAULTS["SIM_RATE_HZ"]) // HIL_HZ
+"""Physics steps per exchange at the defaults."""
 
 
 def initials(n: int) -> list[InitialCondition]:
@@ -166,8 +171,8 @@ def test_missing_autopilot_is_named_after_the_timeout(port_block):
 
 def test_silent_autopilot_is_named_and_the_world_stops(port_block):
     base = port_block(2)
-    # The 11th exchange (60 Hz) is physics step 20 (120 Hz).
-    with pytest.raises(LinkTimeout, match=r"autopilot 0 .* did not answer step 20 "):
+    # The 11th exchange is physics step 10 SUB (2 s of physics at 120 Hz, SUB steps each).
+    with pytest.raises(LinkTimeout, match=rf"autopilot 0 .* did not answer step {10 * SUB} "):
         fly(1, base, 5.0, silent_after=11)
 
 
@@ -176,7 +181,7 @@ def test_fuzzed_stream_leaves_the_world_running_and_counted(port_block):
     world, rs = fly(2, base, 2.0, noise=True)
     rep = world.last_report
     assert rep.steps == 240 and rep.stopped_by == "duration"
-    assert all(len(r.sensor_times) == 120 for r in rs)
+    assert all(len(r.sensor_times) == 2 * HIL_HZ for r in rs)
     assert all(b > 100 for b in rep.bad_frames), rep.bad_frames
 
 
@@ -272,9 +277,10 @@ def test_the_world_over_hil_flies_as_the_fleet_stepped_in_process(port_block):
         while fleet.step_count < world.step_count:
             sensed.append([imu for imu, _, _ in fleet.sense()])
             fleet.advance([replace(answer, time_us=fleet.time_us)] * 3)
-            fleet.advance([None] * 3)  # SIM_RATE_HZ / SIM_HIL_HZ = 2 physics steps
+            for _ in range(SUB - 1):  # SIM_RATE_HZ / SIM_HIL_HZ physics steps an exchange
+                fleet.advance([None] * 3)
         assert fleet.step_count == world.step_count == 240
-        assert world.truths == fleet.truths  # the last exchange's (t = 238/120 s)
+        assert world.truths == fleet.truths  # the last exchange's (t = (240 - SUB)/120 s)
         for i, r in enumerate(rs):
             assert r.sensor_times == [s[i].time_us for s in sensed]
     finally:
