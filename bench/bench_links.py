@@ -68,8 +68,10 @@ def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float =
             time.sleep(0.05)
 
 
-def zenoh_latency(n: int, period_s: float, duration_s: float, port: int) -> dict[str, Any]:
-    """p50/p99 of n aircraft publishing every ``period_s`` through a router for ``duration_s``."""
+def zenoh_latency(n: int, period_s: float, duration_s: float, port: int,
+                  keep_samples: bool = False) -> dict[str, Any]:
+    """p50/p99 of n aircraft publishing every ``period_s`` through a router for ``duration_s``
+    (``keep_samples``: the latencies themselves too, ``lat_s``)."""
     router_ep = f"tcp/127.0.0.1:{port}"
     with tempfile.TemporaryDirectory() as tmp:
         router = subprocess.Popen(_cli("--log-level", "WARNING", "router", "--listen", router_ep))
@@ -104,12 +106,34 @@ def zenoh_latency(n: int, period_s: float, duration_s: float, port: int) -> dict
         counts = [json.loads(Path(o + ".json").read_text()) for o in outs]
     # Every neighbour's plan sent after the first period, to each of the n - 1 others.
     expected = (n - 1) * sum(int(c["counted"]) for c in counts)
-    res = {"aircraft": n, "rate_hz": 1.0 / period_s, "duration_s": duration_s,
+    res: dict[str, Any] = {"aircraft": n, "rate_hz": 1.0 / period_s, "duration_s": duration_s,
            "expected": expected, "lost": expected - int(lat.size),
            "all_connected": all(c["all_seen"] for c in counts), **_pct(lat)}
     if cpu0 is not None and cpu1 is not None:
         res["router_cpu_pct"] = 100.0 * (cpu1 - cpu0) / duration_s
+    if keep_samples:
+        res["lat_s"] = lat
     return res
+
+
+def zenoh_rounds(n: int, period_s: float, duration_s: float, port: int,
+                 rounds: int) -> dict[str, Any]:
+    """:func:`zenoh_latency` ``rounds`` times, each with a router and workers of its own: the
+    percentiles over every round's samples together, and each round's p99 (the spread the
+    machine adds: one 30 s round at 100 aircraft gave 3.7 to 5.3 ms, session 7)."""
+    rs = [zenoh_latency(n, period_s, duration_s, port + 10 * k, keep_samples=True)
+          for k in range(rounds)]
+    pooled = np.concatenate([r.pop("lat_s") for r in rs])
+    out = dict(rs[0])
+    out.update(_pct(pooled), expected=sum(int(r["expected"]) for r in rs),
+               lost=sum(int(r["lost"]) for r in rs), rounds=rounds,
+               all_connected=all(bool(r["all_connected"]) for r in rs),
+               round_p99_ms=[float(r["p99_ms"]) for r in rs],
+               duration_s=duration_s * rounds)
+    cpus = [float(r["router_cpu_pct"]) for r in rs if "router_cpu_pct" in r]
+    if cpus:
+        out["router_cpu_pct"] = float(np.mean(cpus))
+    return out
 
 
 def mavlink_latency(sim_s: float, interval_us: int = 100_000) -> dict[str, Any]:
@@ -309,10 +333,12 @@ def receive_cpu(n: int, rate_hz: float, duration_s: float, port: int) -> dict[st
 def run(quick: bool = False) -> dict[str, Any]:
     dur = 10.0 if quick else 30.0
     zen = []
-    for k, n in enumerate((10, 50, 100)):
-        for period in (1.0, 0.1) if n <= 50 else (1.0,):
+    for k, n in enumerate((10, 50)):
+        for period in (1.0, 0.1):
             zen.append(zenoh_latency(n, period, dur, 7447 + PORT_OFFSET + 2 * k
                                      + (period < 1.0)))
+    # The target case in rounds: its p99 moves by a third from one run to the next here.
+    zen.append(zenoh_rounds(100, 1.0, dur, 7447 + PORT_OFFSET + 4, 1 if quick else 3))
     return {"zenoh": zen, "mavlink": mavlink_latency(20.0 if quick else 60.0),
             "workers": WORKERS, "decode_us": decode_us()}
 
@@ -346,6 +372,12 @@ def markdown(res: dict[str, Any], prev: dict[str, Any] | None) -> str:
             f"| {pair(p['p50_ms'] if p else None, r['p50_ms'], '{:.2f}')} "
             f"| {pair(p['p99_ms'] if p else None, r['p99_ms'], '{:.2f}')} | {r['max_ms']:.1f} "
             f"| {r.get('router_cpu_pct', float('nan')):.1f} |")
+    for r in res["zenoh"]:
+        if "round_p99_ms" in r:
+            lines += ["", f"{r['aircraft']} aircraft: {r['rounds']} rounds of "
+                      f"{r['duration_s'] / r['rounds']:.0f} s, each with its own router and "
+                      "workers; the row pools their samples, the rounds' p99 were "
+                      + ", ".join(f"{v:.2f}" for v in r["round_p99_ms"]) + " ms."]
     if "decode_us" in res:
         d = res["decode_us"]
         lines += ["", f"Decoding one plan (`wire.decode`, JSON to the frozen dataclass) costs "
