@@ -58,7 +58,7 @@ def lockstep(n: int, sim_s: float, base_port: int, repeats: int = 3) -> dict[str
 def run(quick: bool = False) -> dict[str, object]:
     sizes = [1, 5, 20, 50, 100]
     out: dict[str, object] = {"jsbsim_alone_steps_per_s": jsbsim_alone(5 if quick else 20),
-                              "hil_hz": int({p.name: p.default for p in PARAMS}["SIM_HIL_HZ"])}
+                              "hil_hz": int(PARAMS.defaults()["SIM_HIL_HZ"])}
     out["lockstep"] = [
         lockstep(n, (5.0 if quick else 20.0) if n <= 5 else (2.0 if quick else 5.0), 31000 + 10 * i)
         for i, n in enumerate(sizes)

@@ -88,12 +88,12 @@ def _install_logger() -> None:
 TURBULENCE_TYPES = {"none": 0, "milspec": 3, "tustin": 4}  # JSBSim FGWinds::tType
 TRIM_MODES = {"level": 1, "turn": 5, "ground": 2}  # JSBSim TrimMode: tFull, tTurn, tGround
 
-# State read in truth(), in this order: one cached property node each (faster than fdm[path]).
 MAX_ALT_M = 1.0e5
 """Beyond this altitude (above or below sea level) an airframe's physics has diverged."""
 MAX_SPEED_M_S = 1.0e3
 """Beyond this true airspeed an airframe's physics has diverged."""
 
+# State read in truth(), in this order: one cached property node each (faster than fdm[path]).
 _TRUTH_PROPS = (
     "position/lat-geod-deg",
     "position/long-gc-deg",

@@ -143,7 +143,8 @@ class Fleet:
         self.step_count = 0
         self.truths: list[TruthState] = [af.truth() for af in self.airframes]
         self.wrecked: dict[int, dict[str, float]] = {}
-        """Airframes whose physics diverged (a non-finite JSBSim state), by index, with the
+        """Airframes whose physics diverged (a JSBSim state non-finite or beyond anything that
+        flies: ``Airframe.diverged``), by index, with the
         step and time: from then on held at their last finite state, the clock going on, and
         no longer stepped, so that the world and the other aircraft fly on (a CI run's world
         died encoding a NaN latitude after a dead autopilot's airframe hit the ground)."""
@@ -162,8 +163,9 @@ class Fleet:
                 if i not in self.wrecked:
                     t_s = self.step_count * self.dt_s
                     self.wrecked[i] = {"step": self.step_count, "time_s": t_s}
-                    log.error("airframe %d: physics diverged (non-finite JSBSim state) at "
-                              "t = %.2f s: held at its last finite state from now on", i, t_s)
+                    log.error("airframe %d: physics diverged (JSBSim state non-finite or out of "
+                              "bounds) at t = %.2f s: held at its last sane state from now on",
+                              i, t_s)
                 truth = replace(self.truths[i], time_us=round(self.step_count * self.dt_s * 1e6))
             self.truths[i] = truth
             imu, gps = suite.sample(truth)

@@ -143,22 +143,27 @@ class DmpcPlanner:
             if not ob.radius_m >= 0.0:
                 continue  # layer 1 reports a bad obstacle (its notes); nothing to keep out of
             r = ob.radius_m + grow
+            if ob.track_ne_m and not ref_mod._finite(ob.centre_ne_m, ob.time_s,
+                                                     ob.track_speed_m_s, ob.track_ne_m):
+                continue
             if ob.track_ne_m:
-                if not ref_mod._finite(ob.centre_ne_m, ob.time_s, ob.track_speed_m_s,
-                                       ob.track_ne_m):
-                    continue
+                c0 = ref_mod.obstacle_centre(ob, t_s)
+                cx, cy = float(c0[0]), float(c0[1])
+            else:  # obstacle_centre's constant velocity in plain floats (every step, per obstacle)
+                age = max(0.0, t_s - ob.time_s)
+                cx = float(ob.centre_ne_m[0]) + float(ob.velocity_ne_m_s[0]) * age
+                cy = float(ob.centre_ne_m[1]) + float(ob.velocity_ne_m_s[1]) * age
+            # False for a NaN anywhere (centre, velocity, radius): such an obstacle is left out
+            # here as layer 1 leaves it out. Its own travel over the horizon counts.
+            if not math.hypot(cx - px, cy - py) <= r + reach + ref_mod.obstacle_speed(ob) \
+                    * horizon_s:
+                continue
+            if ob.track_ne_m:
                 track = np.array([ref_mod.obstacle_centre(ob, t_s + j * self.tau)
                                   for j in range(self.N + 1)])
-                if float(np.hypot(*(track - (px, py)).T).min()) <= r + reach:
-                    c0 = (float(track[0][0]), float(track[0][1]))
-                    out.append(mpc_mod.KeepOut(c0, (0.0, 0.0), r, track))
-                continue
-            (cx, cy), (vx, vy) = ob.centre_ne_m, ob.velocity_ne_m_s
-            age = max(0.0, t_s - ob.time_s)
-            cx, cy = float(cx) + float(vx) * age, float(cy) + float(vy) * age
-            # False for a NaN anywhere (centre, velocity, radius, time): such an obstacle is
-            # left out here as layer 1 leaves it out.
-            if math.hypot(cx - px, cy - py) <= r + reach + math.hypot(vx, vy) * horizon_s:
+                out.append(mpc_mod.KeepOut((cx, cy), (0.0, 0.0), r, track))
+            else:
+                vx, vy = ob.velocity_ne_m_s
                 out.append(mpc_mod.KeepOut((cx, cy), (float(vx), float(vy)), r))
         return out
 

@@ -19,10 +19,9 @@ from sim.errors import LinkTimeout, SimError
 from sim.world import PARAMS, Fleet, World, WorldConfig
 
 ORIGIN = GeoOrigin(40.85, 14.27, 0.0)
-_DEFAULTS = {p.name: p.default for p in PARAMS}
-HIL_HZ = int(_DEFAULTS["SIM_HIL_HZ"])
+HIL_HZ = int(PARAMS.defaults()["SIM_HIL_HZ"])
 """The default lockstep rate: exchanges per simulated second."""
-SUB = int(_DEFAULTS["SIM_RATE_HZ"]) // HIL_HZ
+SUB = int(PARAMS.defaults()["SIM_RATE_HZ"]) // HIL_HZ
 """Physics steps per exchange at the defaults."""
 
 
