@@ -405,8 +405,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=0.0,
                    help="pace against the wall clock (1 = real time for a human at a GCS)")
     _add_swarm_options(p, "where every autopilot sends GCS telemetry (QGroundControl's port)")
-    p.add_argument("--worlds", type=int, default=1,
-                   help="split the airframes over this many world processes (one core each)")
+    p.add_argument("--worlds", type=_worlds, default="auto", metavar="K|auto",
+                   help="split the airframes over this many world processes (one core each); "
+                        "auto (default): one per core, at most one per aircraft")
     p.add_argument("--hosts", metavar="FILE",
                    help="a host plan (docs/deploy.md): fly only --host's share of a swarm "
                         "spread over several machines joined by Zenoh routers")
@@ -415,6 +416,15 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="MAVLink 2 signing: aircraft i's autopilot and companion use DIR/ap<i>.key "
                         "(made, mode 0600, when missing; docs/mavlink.md)")
     p.set_defaults(func=_run_run)
+
+
+def _worlds(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want a number of worlds or auto, got {text!r}") from None
 
 
 def _default_scenario() -> str:
@@ -430,17 +440,19 @@ def _default_scenario() -> str:
 def _run_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from autopilot.scenario import load as load_scenario
     from gcs import hosts
-    from gcs.launcher import Launcher, Ports
+    from gcs.launcher import Launcher, Ports, auto_worlds
 
     scenario = args.scenario or _default_scenario()
     plan = None
     if args.hosts:
-        from autopilot.scenario import load
-
         if not args.host:
             raise ConfigError("--hosts: name this host with --host NAME")
-        plan = hosts.load(args.hosts, load(scenario).n)
+        plan = hosts.load(args.hosts, load_scenario(scenario).n)
+    if args.worlds == "auto":
+        n = len(plan.host(args.host).aircraft) if plan else load_scenario(scenario).n
+        args.worlds = auto_worlds(n)
     launcher = Launcher(scenario, Path(args.out), speed=args.speed,
                         ports=Ports(args.port_offset, args.gcs_port), swarm=args.swarm,
                         duration_s=args.duration, worlds=args.worlds, host_plan=plan,

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from autopilot.scenario_gen import GenSpec, generate, to_toml
-from gcs.launcher import Launcher, Ports
+from gcs.launcher import Launcher, Ports, auto_worlds
 
 ROOT = Path(__file__).parents[1]
 
@@ -76,8 +76,9 @@ def big_scenario(n: int) -> str:
 
 
 def worlds_for(n: int) -> int:
-    """World processes for n airframes: one up to 20, then one per 50 (a core each)."""
-    return 1 if n < GENERATED_FROM else max(2, n // 50)
+    """World processes for n airframes: ``aeroswarm run``'s default (``--worlds auto``, one per
+    core, at most one per aircraft)."""
+    return auto_worlds(n)
 
 
 def stack(n: int, duration_s: float, offset: int, worlds: int | None = None,

@@ -21,6 +21,8 @@ import typing
 from collections.abc import Iterable, Sequence
 from typing import Any, get_args, get_origin, get_type_hints
 
+import orjson
+
 Quat = tuple[float, float, float, float]
 """(w, x, y, z)."""
 
@@ -193,25 +195,14 @@ def stamp(t_ns: int) -> dict[str, int]:
     return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
 
 
-def finite_or_none(obj: Any) -> Any:
-    """Replace NaN and infinities by None, recursively (JSON has no NaN; Foxglove rejects it)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [finite_or_none(v) for v in obj]
-    return obj
-
-
 def dumps(obj: Any) -> bytes:
-    """Compact JSON bytes of a message (non-finite numbers become null)."""
-    # Almost every message is finite: encode it as it is (C speed) and walk it for NaN only
-    # when the encoder wrote one (or a string happens to contain the word).
-    s = json.dumps(obj, separators=(",", ":"))
-    if "NaN" in s or "Infinity" in s:
-        s = json.dumps(finite_or_none(obj), separators=(",", ":"), allow_nan=False)
-    return s.encode()
+    """Compact JSON bytes of a message (non-finite numbers become null: JSON has no NaN, and
+    Foxglove rejects it).
+
+    orjson writes NaN and infinities as null itself, 3-5x faster than the stdlib's encoder and a
+    walk for NaN: the recorder writes ~300 of these a simulated second per 5 aircraft.
+    """
+    return orjson.dumps(obj, option=orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY)
 
 
 def location_fix(t_ns: int, frame_id: str, lat_deg: float, lon_deg: float, alt_m: float,

@@ -115,6 +115,20 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "autopilot.cli", *args]
 
 
+def auto_worlds(n_aircraft: int, cores: int | None = None) -> int:
+    """``--worlds auto``: one world process per core, at most one per aircraft.
+
+    A world is a lockstep barrier: every exchange it waits for the slowest of its autopilots
+    before it steps any airframe. Two worlds on two cores are two barriers whose waits overlap
+    (the other world steps while one waits), which kept the 2-core machine busier: the paper's
+    five aircraft flew 13.4x median of 8 runs with one world and 17.0x of 6 with two
+    (docs/architecture.md, "Several worlds"). The run itself is the same (the companions keep
+    the worlds in step).
+    """
+    cores = os.cpu_count() if cores is None else cores
+    return max(1, min(n_aircraft, cores or 1))
+
+
 class Launcher:
     def __init__(self, scenario_path: str, out_dir: Path, *, speed: float = 0.0,
                  ports: Ports | None = None, swarm: str = "aeroswarm", progress: bool = True,

@@ -87,3 +87,22 @@ def test_docker_compose_validates_a_hosts_file(tmp_path):
     r = subprocess.run(["docker-compose", "-f", str(out), "config", "-q"], capture_output=True,
                        text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_auto_worlds_is_one_per_core_and_at_most_one_per_aircraft():
+    from gcs.launcher import auto_worlds
+
+    assert auto_worlds(5, cores=2) == 2  # the paper's swarm on this project's 2-core CI machine
+    assert auto_worlds(1, cores=2) == 1
+    assert auto_worlds(5, cores=16) == 5
+    assert auto_worlds(100, cores=2) == 2
+    assert auto_worlds(3, cores=0) == 1  # os.cpu_count() may not know
+
+
+def test_run_takes_a_number_of_worlds_or_auto(capsys):
+    p = build_parser()
+    assert p.parse_args(["run"]).worlds == "auto"
+    assert p.parse_args(["run", "--worlds", "3"]).worlds == 3
+    with pytest.raises(SystemExit):
+        p.parse_args(["run", "--worlds", "many"])
+    assert "want a number of worlds or auto, got 'many'" in capsys.readouterr().err

@@ -1,5 +1,5 @@
 """The recorder's cheap paths: fields decoded only for the messages it writes, JSON channels
-encoded without the NaN walk unless needed. Same frames and bytes as the full paths."""
+encoded by orjson (non-finite numbers as null). Same frames as the full paths."""
 
 from __future__ import annotations
 
@@ -39,14 +39,24 @@ def test_only_the_written_messages_get_fields_the_rest_is_intact():
             assert b.fields == {} and a.fields["roll"] > 0.0  # ATTITUDE: not written decoded
 
 
-def test_dumps_is_the_nan_walking_encoding():
-    def reference(o: object) -> bytes:
-        return json.dumps(fx.finite_or_none(o), separators=(",", ":"), allow_nan=False).encode()
+def _finite_or_none(obj: object) -> object:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite_or_none(v) for v in obj]
+    return obj
 
+
+def test_dumps_writes_compact_json_with_null_for_non_finite_numbers():
     cases = [
         fx.frame_transform(123, "world", "uav0", (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0)),
         {"a": [1.0, math.nan, (2, math.inf)], "b": "x", "c": {"d": -math.inf}},
-        {"text": "NaN in a string is not a number", "v": 1.5},
+        {"text": "NaN in a string is not a number", "v": 1.5, "small": 2.5e-7},
     ]
     for c in cases:
-        assert fx.dumps(c) == reference(c)
+        out = fx.dumps(c)
+        assert json.loads(out) == _finite_or_none(c)
+        assert b" " not in out.replace(b"NaN in a string is not a number", b"")
+        assert b"NaN" not in out.replace(b"NaN in a string", b"") and b"Infinity" not in out
