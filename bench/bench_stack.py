@@ -2,9 +2,10 @@
 recorder, all separate processes) for growing swarms, where the CPU goes, and memory.
 
 1 to 20 aircraft fly the line-abreast scenario below; 50 and 100 fly generated scenarios
-(`aeroswarm gen-scenario`, one V per 20 aircraft, one obstacle per 10) with the world split over
-``worlds_for(n)`` processes. A second, shorter run per profiled size runs every process under
-cProfile (AEROSWARM_PROFILE) for "where the time goes".
+(`aeroswarm gen-scenario`, one V per 20 aircraft, one obstacle per 10). Every size splits the
+world over ``worlds_for(n)`` processes, `aeroswarm run`'s default (``--worlds auto``). A
+second, shorter run per profiled size runs every process under cProfile (AEROSWARM_PROFILE)
+for "where the time goes".
 
     .venv/bin/python bench/bench_stack.py [--quick] [--sizes 50,100] [--duration 20]
         [--worlds K] [--offset 2000]
@@ -202,16 +203,21 @@ def markdown(res: dict, prev: dict | None) -> str:
              "`aeroswarm run` with every part a separate process on this 2-core machine, in "
              "lockstep (companions included). 1-20 aircraft fly a line-abreast formation; 50 and "
              "100 a generated scenario (`aeroswarm gen-scenario`, one V per 20 aircraft, one "
-             "obstacle per 10) with the world split over the given number of processes "
-             "(`aeroswarm run --worlds K`; on two cores that lifts the world's one-core limit, "
-             "but the total CPU per simulated second in the next table bounds the real-time "
-             "factor). Targets: the paper scenario (5 aircraft) at 20x real time or better; 50 "
+             "obstacle per 10). The world is split over the given number of processes, "
+             "`aeroswarm run`'s default `--worlds auto` (one per core, at most one per aircraft: "
+             "2 here from 2 aircraft on; the runs before session 8 used one world up to 20 "
+             "aircraft). Two worlds are two lockstep barriers whose waits overlap; the total CPU "
+             "per simulated second in the next table still bounds the real-time factor. "
+             "Targets: the paper scenario (5 aircraft) at 20x real time or better; 50 "
              "aircraft at 1x or better.", "",
              "| aircraft | worlds | simulated s | world wall s | real-time factor | "
              "DMPC step p50 ms |", "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         p = p_by.get(r["uavs"])
-        lines.append(f"| {r['uavs']} | {r.get('worlds', 1)} | {r['sim_s']:.0f} | "
+        w = str(r.get("worlds", 1))
+        if p and p.get("worlds", 1) != r.get("worlds", 1):
+            w = f"{p.get('worlds', 1)} -> {w}"
+        lines.append(f"| {r['uavs']} | {w} | {r['sim_s']:.0f} | "
                      f"{r['world_wall_s']:.1f} | {pair(p and p['rtf'], r['rtf'], '{:.2f}')} | "
                      f"{r['dmpc_step_p50_ms']:.2f} |")
     flight = all(r.get("cpu_flight_only") for r in rows)

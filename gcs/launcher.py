@@ -120,10 +120,10 @@ def auto_worlds(n_aircraft: int, cores: int | None = None) -> int:
 
     A world is a lockstep barrier: every exchange it waits for the slowest of its autopilots
     before it steps any airframe. Two worlds on two cores are two barriers whose waits overlap
-    (the other world steps while one waits), which kept the 2-core machine busier: the paper's
-    five aircraft flew 13.4x median of 8 runs with one world and 17.0x of 6 with two
-    (docs/architecture.md, "Several worlds"). The run itself is the same (the companions keep
-    the worlds in step).
+    (the other world steps while one waits), which keeps the cores busier: the paper's five
+    aircraft on this project's 2-core machine, 13.9x with one world and 17.8x with two (medians,
+    docs/architecture.md, "Several worlds"). The run itself is the same (the companions keep the
+    worlds in step).
     """
     cores = os.cpu_count() if cores is None else cores
     return max(1, min(n_aircraft, cores or 1))
@@ -308,8 +308,9 @@ class Launcher:
         return popens
 
     def _world_report(self) -> dict[str, object]:
-        """world.json, or the worlds' reports merged: per-aircraft lists in id order, the
-        slowest world's wall time, and each world's own report under ``worlds``."""
+        """world.json, or the worlds' reports merged (and written to world.json): per-aircraft
+        lists in id order, the slowest world's wall time, and each world's own report under
+        ``worlds``."""
         reps = []
         for name in self._world_names():
             try:
@@ -319,11 +320,12 @@ class Launcher:
         if len(reps) == 1:
             return dict(reps[0])
         merged: dict[str, object] = {"worlds": reps}
+        index = {u: k for k, u in enumerate(self.aircraft)}  # this launcher's aircraft, in order
         for key in ("bad_frames", "stale_replies", "frames_ok"):
-            per = [0] * self.sc.n
+            per = [0] * len(self.aircraft)
             for r in reps:
                 for i, v in zip(r["aircraft"], r[key], strict=True):
-                    per[i] = v
+                    per[index[i]] = v
             merged[key] = per
         sim = min(float(r["sim_time_s"]) for r in reps)
         wall = max(float(r["wall_time_s"]) for r in reps)
@@ -333,7 +335,9 @@ class Launcher:
                       wall_time_s=wall, real_time_factor=sim / wall if wall > 0 else None,
                       stopped_by=stopped[0] if len(stopped) == 1 else ", ".join(stopped),
                       goal_time_s=goals[0] if goals else None,
-                      aircraft=list(range(self.sc.n)))
+                      aircraft=list(self.aircraft))
+        # One file for every world count, as one world writes it (tools and tests read it).
+        (self.out / "world.json").write_text(json.dumps(merged, indent=1))
         return merged
 
     # -- a swarm across hosts (docs/deploy.md) ----------------------------------------------

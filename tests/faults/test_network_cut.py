@@ -46,12 +46,13 @@ def test_a_cut_link_between_hosts_is_planned_around_and_rejoined(two_hosts, tmp_
     plan.write_text(PLAN)
     runs = {h: host_run(ns, h, plan, tmp_path / h, str(scenario), OFFSET)
             for h, ns in zip("ab", two_hosts, strict=True)}
-    world_log = tmp_path / "a" / "logs" / "world.log"
+    # One world log, or one per world (--worlds auto: world0.log, world1.log, ...).
+    logs = tmp_path / "a" / "logs"
     cut_at = restored_at = None
     try:
         deadline = time.monotonic() + 180.0
-        while not (world_log.exists()
-                   and "autopilots connected" in world_log.read_text(errors="replace")):
+        while not any("autopilots connected" in f.read_text(errors="replace")
+                      for f in logs.glob("world*.log")):
             assert runs["a"].poll() is None and runs["b"].poll() is None, \
                 (tmp_path / "a" / "launcher.log").read_text()[-3000:]
             assert time.monotonic() < deadline, "the flight did not start"
