@@ -108,7 +108,9 @@ class Companion:
                 if not self.link.interval_acked and now - last_req >= 0.5:
                     self.link.request_state_interval(self.tau_us)
                     last_req = now
-                sel.select(0.1)
+                # Flying, nothing here runs on the wall clock (states drive every step): wake
+                # rarely, as a swarm below real time would spend CPU per simulated second on it.
+                sel.select(0.5 if self.stats.steps and self.link.interval_acked else 0.1)
                 self._apply_commands()
                 states = self.link.poll()
                 self._observe_mode()

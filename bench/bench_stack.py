@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import pstats
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -129,6 +130,32 @@ def stack(n: int, duration_s: float, offset: int, worlds: int | None = None,
                 "min_separation_m": _num(res.summary.get("min_separation_m"))}
 
 
+def zenoh_idle_ms_per_wall_s(port: int, seconds: float = 8.0) -> float:
+    """CPU of one idle companion bus (a :class:`SwarmBus`: its Zenoh client session, its
+    subscriptions and liveliness token) per wall second, through a router of its own: the part
+    of every companion's cost that follows the wall clock rather than its steps (Zenoh's
+    runtime threads wake on timers whether or not anything is published)."""
+    from bench_links import _cli, _wait_listening
+
+    from autopilot.swarm_bus import SwarmBus
+
+    ep = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen(_cli("--log-level", "WARNING", "router", "--listen", ep))
+    try:
+        _wait_listening(port, router)
+        bus = SwarmBus("idlebench", 0, connect=[ep])
+        try:
+            time.sleep(1.0)  # connected, declarations settled
+            c0, w0 = time.process_time(), time.monotonic()
+            time.sleep(seconds)
+            return 1000 * (time.process_time() - c0) / (time.monotonic() - w0)
+        finally:
+            bus.close()
+    finally:
+        router.terminate()
+        router.wait(10)
+
+
 def _mean(v: list[float]) -> float:
     return sum(v) / len(v) if v else math.nan
 
@@ -191,7 +218,8 @@ def run(quick: bool = False, sizes: list[int] | None = None, duration_s: float |
     # Profiling slows every process (cProfile), so it is a separate, shorter run.
     prof = [stack(n, min(dur, 20.0), offset + 200 * (len(sizes) + k), worlds, profile=True)
             for k, n in enumerate(s for s in sizes if s in profile_sizes)]
-    return {"stack": rows, "profiles": prof}
+    return {"stack": rows, "profiles": prof,
+            "zenoh_idle_ms_per_wall_s": zenoh_idle_ms_per_wall_s(7447 + offset + 90)}
 
 
 def markdown(res: dict, prev: dict | None) -> str:
@@ -245,17 +273,39 @@ def markdown(res: dict, prev: dict | None) -> str:
               "flight beside it) divided by the steps taken (one per aircraft per DMPC_TAU), "
               "which includes taking in every neighbour's plan over Zenoh; the DMPC "
               "itself only considers neighbours within DMPC_CUTOFF_M. The DMPC step p50 above "
-              "is wall time and grows with the load on the two cores.", "",
-              "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
-              "whole flight |", "| --- | --- | --- | --- |"]
+              "is wall time and grows with the load on the two cores."]
+    idle = res.get("zenoh_idle_ms_per_wall_s")
+    if idle is None:
+        lines += ["", "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
+                  "whole flight |", "| --- | --- | --- | --- |"]
+    else:
+        lines += ["", f"Part of that cost follows the wall clock, not the steps: an idle "
+                  f"companion bus (its Zenoh session, nothing published) costs {idle:.2f} ms of "
+                  "CPU per wall second here (`zenoh_idle_ms_per_wall_s`: Zenoh's runtime threads "
+                  "wake on timers), so a swarm flying below real time pays it many times per "
+                  "step. `idle share` is that rate times the wall seconds per step of the run "
+                  "(world wall s / steps); `less idle` the per-step cost without it.", "",
+                  "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
+                  "whole flight | idle share ms | less idle, vs 5 aircraft |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+
+    def less_idle(r: dict) -> float:
+        wall_per_step = r["world_wall_s"] / max(r["sim_s"], 1e-9)  # DMPC_TAU = 1 s
+        return float(r["companion_cpu_ms_per_step"]) - (idle or 0.0) * wall_per_step
+
     for r in rows:
         v = r.get("companion_cpu_ms_per_step")
         if v is None:
             continue
         ratio = (f"{v / base['companion_cpu_ms_per_step']:.2f}x"
                  if base and base.get("companion_cpu_ms_per_step") else "")
-        lines.append(f"| {r['uavs']} | {v:.1f} | {ratio} | "
-                     f"{r.get('companion_cpu_ms_per_step_all', math.nan):.1f} |")
+        line = (f"| {r['uavs']} | {v:.1f} | {ratio} | "
+                f"{r.get('companion_cpu_ms_per_step_all', math.nan):.1f} |")
+        if idle is not None:
+            li = less_idle(r)
+            rel = f" ({li / less_idle(base):.2f}x)" if base else ""
+            line += f" {v - li:.2f} | {li:.1f}{rel} |"
+        lines.append(line)
     lines += ["", "Memory: peak resident set per process (VmHWM; shared library pages count in "
               "every process) and the swarm's total proportional set size (PSS: shared pages "
               "split between their users, so the sum is what the machine really gives; 24 GiB "
