@@ -206,6 +206,10 @@ def _num(v: object) -> float:
     return float(v) if isinstance(v, int | float) else math.nan
 
 
+REPEATED = (5, 50)
+"""Sizes with a target (the paper's 5 aircraft at 20x, 50 at 1x): run three times."""
+
+
 def run(quick: bool = False, sizes: list[int] | None = None, duration_s: float | None = None,
         worlds: int | None = None, offset: int = 2000,
         profile_sizes: tuple[int, ...] = (5,)) -> dict[str, object]:
@@ -213,8 +217,18 @@ def run(quick: bool = False, sizes: list[int] | None = None, duration_s: float |
     dur = duration_s or (30.0 if quick else 60.0)
     # 50 and 100 aircraft take minutes to start and fly below real time: 20 s of flight keeps
     # `make bench` near 20 minutes (the companions' per-step figure uses the second half).
-    rows = [stack(n, dur if (duration_s or n < 50) else min(dur, 20.0), offset + 200 * k, worlds)
-            for k, n in enumerate(sizes)]
+    rows = []
+    for k, n in enumerate(sizes):
+        d = dur if (duration_s or n < 50) else min(dur, 20.0)
+        # The targets' sizes three times: one run of a swarm on two shared cores spreads by
+        # 10-30 % (three runs of session 8: 5 aircraft 17.8, 12.1, 16.8x). The median run stands
+        # for the size; the others' real-time factors go beside it.
+        runs = [stack(n, d, offset + 200 * k + 1000 * rep + (100 if rep else 0), worlds)
+                for rep in range(1 if quick or n not in REPEATED else 3)]
+        runs.sort(key=lambda r: _num(r["rtf"]))
+        row = runs[len(runs) // 2]
+        row["rtf_runs"] = [r["rtf"] for r in runs]
+        rows.append(row)
     # Profiling slows every process (cProfile), so it is a separate, shorter run.
     prof = [stack(n, min(dur, 20.0), offset + 200 * (len(sizes) + k), worlds, profile=True)
             for k, n in enumerate(s for s in sizes if s in profile_sizes)]
@@ -224,6 +238,12 @@ def run(quick: bool = False, sizes: list[int] | None = None, duration_s: float |
 
 def markdown(res: dict, prev: dict | None) -> str:
     from report import pair
+
+    def spread(r: dict) -> str:
+        runs = r.get("rtf_runs") or []
+        if len(runs) < 2:
+            return "1 run"
+        return f"median of {len(runs)} ({min(runs):.2f}..{max(runs):.2f})"
 
     p_by = {r["uavs"]: r for r in (prev or {}).get("stack", [])}
     rows = res["stack"]
@@ -235,11 +255,13 @@ def markdown(res: dict, prev: dict | None) -> str:
              "`aeroswarm run`'s default `--worlds auto` (one per core, at most one per aircraft: "
              "2 here from 2 aircraft on; the runs before session 8 used one world up to 20 "
              "aircraft). Two worlds are two lockstep barriers whose waits overlap; the total CPU "
-             "per simulated second in the next table still bounds the real-time factor. "
-             "Targets: the paper scenario (5 aircraft) at 20x real time or better; 50 "
+             "per simulated second in the next table still bounds the real-time factor. The "
+             "targets' sizes (5 and 50 aircraft) fly three times: the median run's figures "
+             "stand in every table, the three real-time factors beside them. Targets: the "
+             "paper scenario (5 aircraft) at 20x real time or better; 50 "
              "aircraft at 1x or better.", "",
              "| aircraft | worlds | simulated s | world wall s | real-time factor | "
-             "DMPC step p50 ms |", "| --- | --- | --- | --- | --- | --- |"]
+             "runs (min..max) | DMPC step p50 ms |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         p = p_by.get(r["uavs"])
         w = str(r.get("worlds", 1))
@@ -247,7 +269,7 @@ def markdown(res: dict, prev: dict | None) -> str:
             w = f"{p.get('worlds', 1)} -> {w}"
         lines.append(f"| {r['uavs']} | {w} | {r['sim_s']:.0f} | "
                      f"{r['world_wall_s']:.1f} | {pair(p and p['rtf'], r['rtf'], '{:.2f}')} | "
-                     f"{r['dmpc_step_p50_ms']:.2f} |")
+                     f"{spread(r)} | {r['dmpc_step_p50_ms']:.2f} |")
     flight = all(r.get("cpu_flight_only") for r in rows)
     lines += ["", "Where the time goes: CPU seconds per process kind over the "
               + ("flight (user + system, from /proc, start-up imports excluded)" if flight else
