@@ -306,7 +306,10 @@ def markdown(res: dict, prev: dict | None) -> str:
                   "CPU per wall second here (`zenoh_idle_ms_per_wall_s`: Zenoh's runtime threads "
                   "wake on timers), so a swarm flying below real time pays it many times per "
                   "step. `idle share` is that rate times the wall seconds per step of the run "
-                  "(world wall s / steps); `less idle` the per-step cost without it.", "",
+                  "(world wall s / steps); `less idle` the per-step cost without it. An estimate "
+                  "only: the idle rate is measured once, after the flights, on a quiet machine "
+                  "(four bench runs of session 8: 1.9-3.1 ms/s), not under the flight's load.",
+                  "",
                   "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
                   "whole flight | idle share ms | less idle, vs 5 aircraft |",
                   "| --- | --- | --- | --- | --- | --- |"]
