@@ -121,7 +121,7 @@ def auto_worlds(n_aircraft: int, cores: int | None = None) -> int:
     A world is a lockstep barrier: every exchange it waits for the slowest of its autopilots
     before it steps any airframe. Two worlds on two cores are two barriers whose waits overlap
     (the other world steps while one waits), which keeps the cores busier: the paper's five
-    aircraft on this project's 2-core machine, 13.9x with one world and 17.8x with two (medians,
+    aircraft on this project's 2-core machine, 13.9x with one world and 17.9x with two (medians,
     docs/architecture.md, "Several worlds"). The run itself is the same (the companions keep the
     worlds in step).
     """
