@@ -440,22 +440,21 @@ def _default_scenario() -> str:
 def _run_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from autopilot.scenario import load as load_scenario
     from gcs import hosts
-    from gcs.launcher import Launcher, Ports, auto_worlds
+    from gcs.launcher import Launcher, Ports
 
     scenario = args.scenario or _default_scenario()
     plan = None
     if args.hosts:
+        from autopilot.scenario import load
+
         if not args.host:
             raise ConfigError("--hosts: name this host with --host NAME")
-        plan = hosts.load(args.hosts, load_scenario(scenario).n)
-    if args.worlds == "auto":
-        n = len(plan.host(args.host).aircraft) if plan else load_scenario(scenario).n
-        args.worlds = auto_worlds(n)
+        plan = hosts.load(args.hosts, load(scenario).n)
     launcher = Launcher(scenario, Path(args.out), speed=args.speed,
                         ports=Ports(args.port_offset, args.gcs_port), swarm=args.swarm,
-                        duration_s=args.duration, worlds=args.worlds, host_plan=plan,
+                        duration_s=args.duration,
+                        worlds=None if args.worlds == "auto" else args.worlds, host_plan=plan,
                         host=args.host,
                         signing_keys=Path(args.signing_keys) if args.signing_keys else None)
     on_stop_signals(launcher.stop)

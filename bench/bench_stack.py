@@ -79,7 +79,7 @@ def big_scenario(n: int) -> str:
 
 def worlds_for(n: int) -> int:
     """World processes for n airframes: ``aeroswarm run``'s default (``--worlds auto``, one per
-    core, at most one per aircraft)."""
+    core, at most one per aircraft), named in the results."""
     return auto_worlds(n)
 
 
@@ -223,7 +223,7 @@ def run(quick: bool = False, sizes: list[int] | None = None, duration_s: float |
         # The targets' sizes three times: one run of a swarm on two shared cores spreads by
         # 10-30 % (three runs of session 8: 5 aircraft 17.8, 12.1, 16.8x). The median run stands
         # for the size; the others' real-time factors go beside it.
-        runs = [stack(n, d, offset + 200 * k + 1000 * rep + (100 if rep else 0), worlds)
+        runs = [stack(n, d, offset + 200 * k + 1100 * rep, worlds)
                 for rep in range(1 if quick or n not in REPEATED else 3)]
         runs.sort(key=lambda r: _num(r["rtf"]))
         row = runs[len(runs) // 2]

@@ -133,7 +133,7 @@ class Launcher:
     def __init__(self, scenario_path: str, out_dir: Path, *, speed: float = 0.0,
                  ports: Ports | None = None, swarm: str = "aeroswarm", progress: bool = True,
                  duration_s: float | None = None, extra_ap_params: dict[str, float] | None = None,
-                 guided_at_s: float = 2.0, worlds: int = 1,
+                 guided_at_s: float = 2.0, worlds: int | None = 1,
                  profile_dir: Path | None = None, host_plan: HostPlan | None = None,
                  host: str | None = None, signing_keys: Path | None = None) -> None:
         self.scenario_path = scenario_path
@@ -147,6 +147,8 @@ class Launcher:
         self.aircraft = list(self.host.aircraft) if self.host else list(range(self.sc.n))
         self.records = self.host is None or self.host.recorder
         self._hosts_bus: LaunchBus | None = None
+        if worlds is None:  # --worlds auto, for the aircraft this launcher flies
+            worlds = auto_worlds(len(self.aircraft))
         if not 1 <= worlds <= len(self.aircraft):
             raise ConfigError(f"--worlds: want 1..{len(self.aircraft)} (one aircraft each at "
                               f"most), got {worlds}")
@@ -270,6 +272,9 @@ class Launcher:
             if self._hosts_bus is not None:
                 self._hosts_bus.close()
         result.world_report = self._world_report()
+        if self.worlds > 1 and result.world_report:
+            # One file for every world count, as one world writes it (tools and tests read it).
+            (self.out / "world.json").write_text(json.dumps(result.world_report, indent=1))
         for name, rc in result.returncodes.items():
             if name.startswith("world") and rc != 0:
                 raise ConfigError(f"{name} failed (exit {rc}); see "
@@ -308,9 +313,8 @@ class Launcher:
         return popens
 
     def _world_report(self) -> dict[str, object]:
-        """world.json, or the worlds' reports merged (and written to world.json): per-aircraft
-        lists in id order, the slowest world's wall time, and each world's own report under
-        ``worlds``."""
+        """world.json, or the worlds' reports merged: per-aircraft lists in id order, the
+        slowest world's wall time, and each world's own report under ``worlds``."""
         reps = []
         for name in self._world_names():
             try:
@@ -336,8 +340,6 @@ class Launcher:
                       stopped_by=stopped[0] if len(stopped) == 1 else ", ".join(stopped),
                       goal_time_s=goals[0] if goals else None,
                       aircraft=list(self.aircraft))
-        # One file for every world count, as one world writes it (tools and tests read it).
-        (self.out / "world.json").write_text(json.dumps(merged, indent=1))
         return merged
 
     # -- a swarm across hosts (docs/deploy.md) ----------------------------------------------

@@ -106,3 +106,16 @@ def test_run_takes_a_number_of_worlds_or_auto(capsys):
     with pytest.raises(SystemExit):
         p.parse_args(["run", "--worlds", "many"])
     assert "want a number of worlds or auto, got 'many'" in capsys.readouterr().err
+
+
+def test_a_launcher_given_no_world_count_flies_auto_worlds_for_its_own_aircraft(tmp_path):
+    from pathlib import Path
+
+    from gcs.launcher import Launcher, auto_worlds
+
+    paper = str(Path(__file__).parents[2] / "scenarios" / "paper.toml")
+    assert Launcher(paper, tmp_path, worlds=None).worlds == auto_worlds(5)
+    p = tmp_path / "hosts.toml"
+    p.write_text(PLAN)
+    one = Launcher(paper, tmp_path, worlds=None, host_plan=hosts.load(str(p), 5), host="b")
+    assert one.worlds == auto_worlds(2)  # host b's share: aircraft 3 and 4
