@@ -307,8 +307,10 @@ def markdown(res: dict, prev: dict | None) -> str:
                   "wake on timers), so a swarm flying below real time pays it many times per "
                   "step. `idle share` is that rate times the wall seconds per step of the run "
                   "(world wall s / steps); `less idle` the per-step cost without it. An estimate "
-                  "only: the idle rate is measured once, after the flights, on a quiet machine "
-                  "(four bench runs of session 8: 1.9-3.1 ms/s), not under the flight's load.",
+                  "only: the idle rate is measured once, after the flights, on a quiet machine, "
+                  "not under the flight's load. Up to session 8 (commit 2a6b985) the stack ran "
+                  "eclipse-zenoh 1.10.2, whose idle session cost 1.9-3.1 ms/s (four bench runs); "
+                  "from session 9 it requires 1.9 (0.3-0.4 ms/s; docs/zenoh.md).",
                   "",
                   "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
                   "whole flight | idle share ms | less idle, vs 5 aircraft |",

@@ -39,7 +39,9 @@ def render(results: Path) -> str:
         before = (f" Previous figures: {pm['date']} on {pm['cpu']} ({pm['cores']} cores), commit "
                   f"{pm['commit']}." if pm else "")
         out.append(f"\n_Measured {m['date']} on {m['cpu']} ({m['cores']} cores), Python "
-                   f"{m['python']}, commit {m['commit']}{', quick run' if cur['quick'] else ''}."
+                   f"{m['python']}, commit {m['commit']}"
+                   f"{', eclipse-zenoh ' + m['zenoh'] if 'zenoh' in m else ''}"
+                   f"{', quick run' if cur['quick'] else ''}."
                    f"{before} Reproduce: `make bench` or "
                    f"`.venv/bin/python bench/run.py {name}`._\n")
     return "\n".join(out)

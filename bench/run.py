@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import json
 import os
 import platform
@@ -40,6 +41,8 @@ def machine() -> dict[str, str]:
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                                  text=True, cwd=HERE.parent).stdout.strip(),
+        # The version decides a Zenoh session's idle CPU by a factor of 6 (docs/zenoh.md).
+        "zenoh": importlib.metadata.version("eclipse-zenoh"),
     }
 
 
