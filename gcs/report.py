@@ -345,7 +345,7 @@ def _figures(rec: Recording, scenario: Scenario, series: dict[str, Any], out: Pa
                         if b.get("reference_point_ne_m") and None not in b["reference_point_ne_m"]])
         if ref.size:
             ax.plot(ref[:, 1], ref[:, 0], "-", lw=1.2, label=f"uav{u} reference")
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     paths.append(out / "fig6_reference_trajectories.png")
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -356,7 +356,7 @@ def _figures(rec: Recording, scenario: Scenario, series: dict[str, Any], out: Pa
     for u, tr in sorted(rec.truth.items()):
         ax.plot(tr.ne[:, 1], tr.ne[:, 0], "-", lw=1.2, label=f"uav{u}")
         ax.plot(tr.ne[0, 1], tr.ne[0, 0], "ko", ms=3)
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     paths.append(out / "fig7_actual_trajectories.png")
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -370,7 +370,7 @@ def _figures(rec: Recording, scenario: Scenario, series: dict[str, Any], out: Pa
         a1.axhline(r_min, color="k", ls="--", lw=1, label=f"minimum R_i = {r_min:g} m")
     a1.set_ylabel("distance to obstacle boundary [m]")
     a1.set_yscale("symlog", linthresh=10.0)
-    a1.legend(fontsize=6, ncol=2)
+    _legend(a1, fontsize=6, ncol=2)
     a1.grid(True, alpha=0.3)
     for (a, b), (t, d, _) in sorted(series["pair"].items()):
         a2.plot(t, d, lw=1, label=f"uav{a} - uav{b}")
@@ -380,7 +380,7 @@ def _figures(rec: Recording, scenario: Scenario, series: dict[str, Any], out: Pa
     a2.set_ylabel("distance between aircraft [m]")
     a2.set_yscale("symlog", linthresh=10.0)
     a2.set_xlabel("time [s]")
-    a2.legend(fontsize=6, ncol=2)
+    _legend(a2, fontsize=6, ncol=2)
     a2.grid(True, alpha=0.3)
     fig.suptitle("Fig. 8: distances to obstacles and between aircraft")
     paths.append(out / "fig8_distances.png")
@@ -396,12 +396,19 @@ def _figures(rec: Recording, scenario: Scenario, series: dict[str, Any], out: Pa
     ax.set_ylabel("formation error E_i [m]")
     ax.set_yscale("symlog", linthresh=10.0)
     ax.set_title("Fig. 9: formation error index (21); dotted: 10% of l_i")
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     ax.grid(True, alpha=0.3)
     paths.append(out / "fig9_formation_error.png")
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
     return paths
+
+
+def _legend(ax: Any, **kw: Any) -> None:
+    """A legend when the axes have labelled lines: a run without obstacles, neighbours or a
+    formation has none for that figure (and matplotlib would warn of an empty legend)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
 
 
 def report(mcap_path: str | Path, out_dir: str | Path,

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
+from pathlib import Path
 
 import pytest
 
@@ -171,3 +173,42 @@ def test_formation_error_after_the_whole_formation_assembled(summary):
     assert win["max"] == pytest.approx(97.0, abs=0.03)
     assert win["max_over_l"] == pytest.approx(0.97, abs=0.001)
     assert win["mean"] == pytest.approx((33 * 5.0 + 97.0) / 34, abs=0.03)
+
+
+SOLO = """
+name = "solo"
+[origin]
+lat_deg = 41.10
+lon_deg = 14.20
+alt_m = 50.0
+[goal]
+ne_m = [3010.0, 0.0]
+[[uav]]
+id = 0
+position_ne_m = [0.0, 0.0]
+[stop]
+max_time_s = 200.0
+"""
+
+
+def test_figures_of_a_run_without_obstacles_neighbours_or_formation(tmp_path):
+    # Fig. 8's two panels and Fig. 9 have nothing to plot: no legend, no warning, still drawn.
+    sc = loads(SOLO, "solo.toml")
+    rec = Recorder(tmp_path / "solo.mcap", sc, ("127.0.0.1", 0))
+    enc = FrameEncoder(1, 51)
+    for t in T:
+        lat, lon, alt = sc.origin.to_geodetic(*leader(t), -300.0)
+        rec.on_datagram(enc.build(
+            "HIL_STATE_QUATERNION", time_usec=t * 1_000_000,
+            attitude_quaternion=[1.0, 0.0, 0.0, 0.0], rollspeed=0.0, pitchspeed=0.0,
+            yawspeed=0.0, lat=round(lat * 1e7), lon=round(lon * 1e7), alt=round(alt * 1000),
+            vx=3000, vy=0, vz=0, ind_airspeed=3000, true_airspeed=3000, xacc=0, yacc=0,
+            zacc=-1000), 1_700_000_000_000_000_000 + t * 500_000_000)
+    rec.finish()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = report(rec.out_path, tmp_path / "out", sc, wall_time_s=10.0)
+    assert s["min_separation_m"] is None
+    assert sorted(Path(f).name for f in s["figures"]) == [
+        "fig6_reference_trajectories.png", "fig7_actual_trajectories.png",
+        "fig8_distances.png", "fig9_formation_error.png"]
