@@ -3,7 +3,7 @@ recorder, all separate processes) for growing swarms, where the CPU goes, and me
 
 1 to 20 aircraft fly the line-abreast scenario below; 50 and 100 fly generated scenarios
 (`aeroswarm gen-scenario`, one V per 20 aircraft, one obstacle per 10). Every size splits the
-world over ``worlds_for(n)`` processes, `aeroswarm run`'s default (``--worlds auto``). A
+world over ``auto_worlds(n)`` processes, `aeroswarm run`'s default (``--worlds auto``). A
 second, shorter run per profiled size runs every process under cProfile (AEROSWARM_PROFILE)
 for "where the time goes".
 
@@ -77,19 +77,13 @@ def big_scenario(n: int) -> str:
                    "[params.companion]\nDMPC_NBR_WAIT_S = 60.0\n")
 
 
-def worlds_for(n: int) -> int:
-    """World processes for n airframes: ``aeroswarm run``'s default (``--worlds auto``, one per
-    core, at most one per aircraft), named in the results."""
-    return auto_worlds(n)
-
-
 def stack(n: int, duration_s: float, offset: int, worlds: int | None = None,
           profile: bool = False) -> dict[str, object]:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / f"bench{n}.toml"
         path.write_text(big_scenario(n) if n >= GENERATED_FROM
                         else scenario(n, duration_s))
-        k = worlds_for(n) if worlds is None else worlds
+        k = auto_worlds(n) if worlds is None else worlds  # aeroswarm run's default
         prof_dir = Path(d) / "prof" if profile else None
         t0 = time.monotonic()
         la = Launcher(str(path), Path(d) / "out", ports=Ports(offset=offset, gcs=27550 + offset),
@@ -320,6 +314,7 @@ def markdown(res: dict, prev: dict | None) -> str:
         wall_per_step = r["world_wall_s"] / max(r["sim_s"], 1e-9)  # DMPC_TAU = 1 s
         return float(r["companion_cpu_ms_per_step"]) - (idle or 0.0) * wall_per_step
 
+    base_li = less_idle(base) if base and idle is not None else None
     for r in rows:
         v = r.get("companion_cpu_ms_per_step")
         if v is None:
@@ -330,7 +325,7 @@ def markdown(res: dict, prev: dict | None) -> str:
                 f"{r.get('companion_cpu_ms_per_step_all', math.nan):.1f} |")
         if idle is not None:
             li = less_idle(r)
-            rel = f" ({li / less_idle(base):.2f}x)" if base else ""
+            rel = f" ({li / base_li:.2f}x)" if base_li else ""
             line += f" {v - li:.2f} | {li:.1f}{rel} |"
         lines.append(line)
     lines += ["", "Memory: peak resident set per process (VmHWM; shared library pages count in "

@@ -66,6 +66,18 @@ def follower(t: int) -> tuple[float, float]:
     return (30.0 * t - 100.0, 40.0 if t < 50 else 5.0)  # 40 m off its slot, then 5 m
 
 
+def truth_frame(enc: FrameEncoder, sc, pos: tuple[float, float], t: int) -> bytes:
+    """The world's HIL_STATE_QUATERNION of an aircraft at ``pos`` (north, east), 300 m up,
+    level and flying north at 30 m/s, at ``t`` s."""
+    lat, lon, alt = sc.origin.to_geodetic(pos[0], pos[1], -300.0)
+    return enc.build(
+        "HIL_STATE_QUATERNION", time_usec=t * 1_000_000,
+        attitude_quaternion=[1.0, 0.0, 0.0, 0.0], rollspeed=0.0, pitchspeed=0.0,
+        yawspeed=0.0, lat=round(lat * 1e7), lon=round(lon * 1e7), alt=round(alt * 1000),
+        vx=3000, vy=0, vz=0, ind_airspeed=3000, true_airspeed=3000, xacc=0, yacc=0,
+        zacc=-1000)
+
+
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("report")
@@ -75,14 +87,7 @@ def summary(tmp_path_factory):
     wall = 1_700_000_000_000_000_000
     for t in T:
         for u, pos in enumerate((leader(t), follower(t))):
-            lat, lon, alt = sc.origin.to_geodetic(pos[0], pos[1], -300.0)
-            frame = enc[u].build(
-                "HIL_STATE_QUATERNION", time_usec=t * 1_000_000,
-                attitude_quaternion=[1.0, 0.0, 0.0, 0.0], rollspeed=0.0, pitchspeed=0.0,
-                yawspeed=0.0, lat=round(lat * 1e7), lon=round(lon * 1e7), alt=round(alt * 1000),
-                vx=3000, vy=0, vz=0, ind_airspeed=3000, true_airspeed=3000, xacc=0, yacc=0,
-                zacc=-1000)
-            rec.on_datagram(frame, wall + t * 500_000_000)
+            rec.on_datagram(truth_frame(enc[u], sc, pos, t), wall + t * 500_000_000)
         if t % 2 == 0:  # DMPC steps every 2 s: reference 5 m (leader) and 1 m (follower) off
             for u, pos, off, step, fb in ((0, leader(t), (3.0, 4.0), 0.010, t // 50),
                                           (1, follower(t), (0.0, 1.0), 0.020, min(1, t // 90))):
@@ -197,13 +202,8 @@ def test_figures_of_a_run_without_obstacles_neighbours_or_formation(tmp_path):
     rec = Recorder(tmp_path / "solo.mcap", sc, ("127.0.0.1", 0))
     enc = FrameEncoder(1, 51)
     for t in T:
-        lat, lon, alt = sc.origin.to_geodetic(*leader(t), -300.0)
-        rec.on_datagram(enc.build(
-            "HIL_STATE_QUATERNION", time_usec=t * 1_000_000,
-            attitude_quaternion=[1.0, 0.0, 0.0, 0.0], rollspeed=0.0, pitchspeed=0.0,
-            yawspeed=0.0, lat=round(lat * 1e7), lon=round(lon * 1e7), alt=round(alt * 1000),
-            vx=3000, vy=0, vz=0, ind_airspeed=3000, true_airspeed=3000, xacc=0, yacc=0,
-            zacc=-1000), 1_700_000_000_000_000_000 + t * 500_000_000)
+        rec.on_datagram(truth_frame(enc, sc, leader(t), t),
+                        1_700_000_000_000_000_000 + t * 500_000_000)
     rec.finish()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
