@@ -13,6 +13,7 @@ for "where the time goes".
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import pstats
@@ -21,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from autopilot.companion import PARAMS as COMPANION_PARAMS
+from autopilot.scenario import loads
 from autopilot.scenario_gen import GenSpec, generate, to_toml
 from gcs.launcher import Launcher, Ports, auto_worlds
 
@@ -77,12 +80,27 @@ def big_scenario(n: int) -> str:
                    "[params.companion]\nDMPC_NBR_WAIT_S = 60.0\n")
 
 
+def flown_scenario(n: int, duration_s: float) -> str:
+    """The scenario text a stack run of n aircraft flies."""
+    return big_scenario(n) if n >= GENERATED_FROM else scenario(n, duration_s)
+
+
+def neighbours_in_cutoff(n: int) -> float:
+    """Mean number of other aircraft within DMPC_CUTOFF_M (its default) of each one at the
+    start of the n-aircraft run: the neighbours a companion plans around, as against the
+    n - 1 whose plans it takes in."""
+    cut = float(COMPANION_PARAMS.defaults()["DMPC_CUTOFF_M"])
+    starts = [u.position_ne_m for u in loads(flown_scenario(n, 20.0)).uavs]
+    near = sum(1 for a, b in itertools.permutations(starts, 2)
+               if math.dist(a, b) <= cut)
+    return near / len(starts)
+
+
 def stack(n: int, duration_s: float, offset: int, worlds: int | None = None,
           profile: bool = False) -> dict[str, object]:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / f"bench{n}.toml"
-        path.write_text(big_scenario(n) if n >= GENERATED_FROM
-                        else scenario(n, duration_s))
+        path.write_text(flown_scenario(n, duration_s))
         k = auto_worlds(n) if worlds is None else worlds  # aeroswarm run's default
         prof_dir = Path(d) / "prof" if profile else None
         t0 = time.monotonic()
@@ -289,11 +307,16 @@ def markdown(res: dict, prev: dict | None) -> str:
               "flight beside it) divided by the steps taken (one per aircraft per DMPC_TAU), "
               "which includes taking in every neighbour's plan over Zenoh; the DMPC "
               "itself only considers neighbours within DMPC_CUTOFF_M. The DMPC step p50 above "
-              "is wall time and grows with the load on the two cores."]
+              "is wall time and grows with the load on the two cores. `neighbours in cut-off`: "
+              "the mean number of other aircraft within DMPC_CUTOFF_M (3 km) of each at the "
+              "start (`bench_stack.neighbours_in_cutoff`). The generated 100-aircraft swarm is "
+              "8.6 km wide, so each aircraft has some 54 neighbours in range against 4 at 5 "
+              "aircraft: a companion that took in only the plans of those in range would still "
+              "take in 13 times as many."]
     idle = res.get("zenoh_idle_ms_per_wall_s")
     if idle is None:
-        lines += ["", "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
-                  "whole flight |", "| --- | --- | --- | --- |"]
+        lines += ["", "| aircraft | neighbours in cut-off | companion CPU ms per step, 2nd half "
+                  "| vs 5 aircraft | whole flight |", "| --- | --- | --- | --- | --- |"]
     else:
         lines += ["", f"Part of that cost follows the wall clock, not the steps: an idle "
                   f"companion bus (its Zenoh session, nothing published) costs {idle:.2f} ms of "
@@ -306,9 +329,9 @@ def markdown(res: dict, prev: dict | None) -> str:
                   "eclipse-zenoh 1.10.2, whose idle session cost 1.9-3.1 ms/s (four bench runs); "
                   "from session 9 it requires 1.9 (0.3-0.4 ms/s; docs/zenoh.md).",
                   "",
-                  "| aircraft | companion CPU ms per step, 2nd half | vs 5 aircraft | "
-                  "whole flight | idle share ms | less idle, vs 5 aircraft |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| aircraft | neighbours in cut-off | companion CPU ms per step, 2nd half | "
+                  "vs 5 aircraft | whole flight | idle share ms | less idle, vs 5 aircraft |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
 
     def less_idle(r: dict) -> float:
         wall_per_step = r["world_wall_s"] / max(r["sim_s"], 1e-9)  # DMPC_TAU = 1 s
@@ -321,7 +344,7 @@ def markdown(res: dict, prev: dict | None) -> str:
             continue
         ratio = (f"{v / base['companion_cpu_ms_per_step']:.2f}x"
                  if base and base.get("companion_cpu_ms_per_step") else "")
-        line = (f"| {r['uavs']} | {v:.1f} | {ratio} | "
+        line = (f"| {r['uavs']} | {neighbours_in_cutoff(r['uavs']):.1f} | {v:.1f} | {ratio} | "
                 f"{r.get('companion_cpu_ms_per_step_all', math.nan):.1f} |")
         if idle is not None:
             li = less_idle(r)
