@@ -10,6 +10,9 @@ MAVLink 2 framing with the payload's trailing zero bytes trimmed, X.25 CRC with 
 (``fastcrc``, the C checksum pymavlink itself uses). Unsigned MAVLink 2 frames only; the codec
 falls back to pymavlink for anything else (signed links, MAVLink 1, unknown lengths).
 
+:func:`unpack` with :class:`DialectSpecs` parses any message of a dialect the same way: the
+recorder's :class:`~autopilot.mavlink.telemetry.FrameDecoder` reads every frame of a run so.
+
 References: MAVLink 2 serialization (https://mavlink.io/en/guide/serialization.html: field
 reordering by size, payload truncation of trailing zeros, CRC_EXTRA) and packet format
 (https://mavlink.io/en/guide/mavlink_2.html).
@@ -18,7 +21,7 @@ reordering by size, payload truncation of trailing zeros, CRC_EXTRA) and packet 
 from __future__ import annotations
 
 import struct
-from typing import Any
+from typing import Any, Protocol
 
 from fastcrc import crc16
 from pymavlink.dialects.v20 import common as mavlink2
@@ -102,13 +105,34 @@ BAD = object()
 """parse(): the frame is one of ours but its CRC is wrong."""
 
 
-def parse(buf: bytearray) -> HilFrame | object | None:
-    """Parse the whole frame at the start of ``buf`` if it is an unsigned MAVLink 2 HIL frame
-    no longer than its message; None when pymavlink should handle it, :data:`BAD` when its
-    CRC fails."""
+class DialectSpecs:
+    """Every message of a pymavlink dialect as a :class:`_Spec`, each built the first time its
+    id is asked for (:func:`unpack` over any message, as the recorder reads them)."""
+
+    def __init__(self, dialect: Any) -> None:
+        self._classes: dict[int, Any] = dialect.mavlink_map
+        self._specs: dict[int, _Spec | None] = {}
+
+    def get(self, msgid: int) -> _Spec | None:
+        try:
+            return self._specs[msgid]
+        except KeyError:
+            cls = self._classes.get(msgid)
+            spec = self._specs[msgid] = _Spec(cls) if cls is not None else None
+            return spec
+
+
+class _Specs(Protocol):
+    def get(self, msgid: int, /) -> _Spec | None: ...
+
+
+def unpack(buf: bytearray, specs: _Specs = SPECS) -> tuple[_Spec, tuple[Any, ...]] | object | None:
+    """The message and its unpacked payload (payload order) of the whole frame at the start of
+    ``buf``, if it is an unsigned MAVLink 2 frame of a message in ``specs`` no longer than its
+    message; None when pymavlink should handle it, :data:`BAD` when its CRC fails."""
     if buf[0] != 0xFD or buf[2] != 0:
         return None
-    spec = SPECS.get(buf[7] | buf[8] << 8 | buf[9] << 16)
+    spec = specs.get(buf[7] | buf[8] << 8 | buf[9] << 16)
     plen = buf[1]
     if spec is None or plen > spec.size:
         return None
@@ -120,6 +144,17 @@ def parse(buf: bytearray) -> HilFrame | object | None:
         values = spec.st.unpack(bytes(mv[10:10 + plen]) + spec.zeros[plen:])
     finally:
         mv.release()
+    return spec, values
+
+
+def parse(buf: bytearray) -> HilFrame | object | None:
+    """Parse the whole frame at the start of ``buf`` if it is an unsigned MAVLink 2 HIL frame
+    no longer than its message; None when pymavlink should handle it, :data:`BAD` when its
+    CRC fails."""
+    got = unpack(buf)
+    if not isinstance(got, tuple):
+        return got
+    spec, values = got
     f = HilFrame(spec.name)
     d = f.__dict__
     for name, k, n in spec.fields:

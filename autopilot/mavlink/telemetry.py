@@ -13,6 +13,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import development as dialect
 
+from autopilot.mavlink import hil_wire
 from autopilot.mavlink.codec import MavlinkCodec
 
 DIALECT = "development"
@@ -63,11 +64,16 @@ class FrameDecoder:
     truncated frame at the end of one datagram is counted bad and cannot hold the next back.
     """
 
-    def __init__(self, fields_of: frozenset[str] | None = None) -> None:
+    def __init__(self, fields_of: frozenset[str] | None = None, *, structs: bool = True) -> None:
         self._codec = MavlinkCodec(0, 0, dialect=dialect)
         self.fields_of = fields_of
         """Fill :attr:`Frame.fields` only for these message names (None: all). Turning every
         frame into a dict of plain values was most of a recorder's CPU; it reads a few."""
+        self._structs = structs
+        """Parse datagrams with the pre-built structs (:meth:`_by_structs`) where they can;
+        False: pymavlink for every frame (the reference the tests compare with)."""
+        self._specs = hil_wire.DialectSpecs(dialect)
+        self._layouts: dict[int, _Layout] = {}
 
     @property
     def bad_frames(self) -> int:
@@ -76,9 +82,71 @@ class FrameDecoder:
 
     def datagram(self, data: bytes) -> list[Frame]:
         """All verified frames of one datagram, in order."""
+        if self._structs:
+            frames = self._by_structs(data)
+            if frames is not None:
+                return frames
         msgs = self._codec.frames(data) + self._codec.flush_frames()
         only = self.fields_of
         return [_frame(m, only is None or m.get_type() in only) for m in msgs]
+
+    def _by_structs(self, data: bytes) -> list[Frame] | None:
+        """The datagram's frames when every byte of it is an unsigned MAVLink 2 frame of a
+        known message whose CRC holds, parsed by the messages' pre-built structs
+        (:func:`hil_wire.unpack`: the same values as pymavlink's decode, ~5x cheaper); None
+        otherwise, and pymavlink parses the whole datagram (bad bytes are counted there).
+
+        A frame whose fields are wanted and that has a char array (STATUSTEXT) goes to
+        pymavlink too, for its strings."""
+        buf = bytearray(data)
+        out: list[Frame] = []
+        only = self.fields_of
+        while buf:
+            if len(buf) < 12 or buf[0] != 0xFD:
+                return None
+            need = 12 + buf[1]
+            if len(buf) < need:
+                return None
+            got = hil_wire.unpack(buf, self._specs)
+            if not isinstance(got, tuple):
+                return None
+            spec, values = got
+            lay = self._layouts.get(spec.msgid)
+            if lay is None:
+                lay = self._layouts[spec.msgid] = _Layout(spec, dialect.mavlink_map[spec.msgid])
+            fields: dict[str, Any] = {}
+            if only is None or spec.name in only:
+                if lay.fields is None:
+                    return None
+                fields = {name: list(values[k:k + n]) if n else values[k]
+                          for name, k, n in lay.fields}
+            out.append(Frame(
+                raw=bytes(buf[:need]), sysid=buf[5], compid=buf[6], msgid=spec.msgid,
+                seq=buf[4], name=spec.name, fields=fields,
+                time_us=None if lay.time is None else int(values[lay.time]) * lay.scale))
+            del buf[:need]
+        return out
+
+
+class _Layout:
+    """How :meth:`FrameDecoder._by_structs` reads one message's unpacked payload: its fields
+    in pymavlink's order (``to_dict``'s), None when one is a char (a string); where its time
+    stamp is and its scale to microseconds (as :func:`_frame` takes it)."""
+
+    __slots__ = ("fields", "scale", "time")
+
+    def __init__(self, spec: hil_wire._Spec, cls: Any) -> None:
+        chars = "char" in cls.fieldtypes
+        declared = sorted(spec.fields, key=lambda f: cls.fieldnames.index(f[0]))
+        self.fields: tuple[tuple[str, int, int], ...] | None = (
+            None if chars else tuple(declared))
+        at = {name: k for name, k, _ in spec.fields}
+        self.time: int | None = None
+        self.scale = 1
+        if "time_boot_ms" in at:
+            self.time, self.scale = at["time_boot_ms"], 1000
+        elif "time_usec" in at:
+            self.time = at["time_usec"]
 
 
 def _frame(m: Any, with_fields: bool = True) -> Frame:
@@ -114,7 +182,7 @@ class FrameEncoder:
     def __init__(self, sysid: int, compid: int) -> None:
         self._mav = dialect.MAVLink(None, srcSystem=sysid, srcComponent=compid)
 
-    def build(self, name: str, **fields: Any) -> bytes:
+    def build(self, name: str, /, **fields: Any) -> bytes:
         """One frame of message ``name`` (this encoder's sequence numbers)."""
         enc = getattr(self._mav, f"{name.lower()}_encode")
         args = {k: (v.encode() if isinstance(v, str) else v) for k, v in fields.items()}

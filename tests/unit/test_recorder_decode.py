@@ -60,3 +60,75 @@ def test_dumps_writes_compact_json_with_null_for_non_finite_numbers():
         assert json.loads(out) == _finite_or_none(c)
         assert b" " not in out.replace(b"NaN in a string is not a number", b"")
         assert b"NaN" not in out.replace(b"NaN in a string", b"") and b"Infinity" not in out
+
+
+_RANGES = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535),
+           "int16_t": (-32768, 32767), "uint32_t": (0, 2**32 - 1), "int32_t": (-2**31, 2**31 - 1),
+           "uint64_t": (0, 2**64 - 1), "int64_t": (-2**63, 2**63 - 1)}
+
+
+def _every_message(seed: int) -> list[bytes]:
+    """One frame of every message of the recorder's dialect, its fields drawn at random (floats
+    on a grid that float32 holds exactly, so both decoders must give the same numbers)."""
+    import random
+
+    from pymavlink.dialects.v20 import development as dialect
+
+    rng = random.Random(seed)
+    enc = FrameEncoder(7, 1)
+    out = []
+    for cls in sorted(dialect.mavlink_map.values(), key=lambda c: c.id):
+        args: dict[str, object] = {}
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))  # wire order
+        for name, typ in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+            n = lengths[name]
+            def draw(typ: str = typ) -> object:
+                if typ in ("float", "double"):
+                    return rng.randint(-4000, 4000) * 0.25
+                lo, hi = _RANGES[typ]
+                # Zeros often: MAVLink 2 trims a payload's trailing zero bytes.
+                return 0 if rng.random() < 0.3 else rng.randint(lo, hi)
+
+            if typ == "char":
+                args[name] = "".join(rng.choice("abc xyz") for _ in range(rng.randint(0, n or 1)))
+            elif n:
+                args[name] = [draw() for _ in range(n)]
+            else:
+                args[name] = draw()
+        out.append(enc.build(cls.msgname, **args))
+    return out
+
+
+def test_the_struct_path_reads_every_message_as_pymavlink_does():
+    frames = _every_message(1)
+    assert len(frames) > 200
+    fast, ref = FrameDecoder(), FrameDecoder(structs=False)
+    used = 0
+    for data in frames:
+        got = fast.datagram(data)
+        assert got == ref.datagram(data), got
+        used += fast._by_structs(data) is not None  # white-box: the struct path itself ran
+    # Every message without a string field went the struct way (strings go to pymavlink).
+    from pymavlink.dialects.v20 import development as dialect
+    assert used == sum("char" not in c.fieldtypes for c in dialect.mavlink_map.values())
+    # Several frames to a datagram, as an autopilot sends its telemetry.
+    lean, lean_ref = FrameDecoder(fields_of=DECODED), FrameDecoder(DECODED, structs=False)
+    for k in range(0, len(frames), 5):
+        data = b"".join(frames[k:k + 5])
+        assert lean.datagram(data) == lean_ref.datagram(data)
+
+
+def test_a_datagram_with_a_bad_frame_is_read_and_counted_as_before():
+    frames = _every_message(2)[:6]
+    bad = bytearray(frames[2])
+    bad[-1] ^= 0xFF  # its CRC
+    data = frames[0] + frames[1] + bytes(bad) + frames[3]
+    fast, ref = FrameDecoder(), FrameDecoder(structs=False)
+    got = fast.datagram(data)
+    assert got == ref.datagram(data)
+    assert [f.raw for f in got] == [frames[0], frames[1], frames[3]]
+    assert fast.bad_frames == ref.bad_frames > 0
+    # And noise, a truncated frame, an empty datagram.
+    for data in (b"\x00\x01\x02", frames[0][:-3], b"", frames[0] + b"\xfd\x09"):
+        assert fast.datagram(data) == ref.datagram(data)
+    assert fast.bad_frames == ref.bad_frames
