@@ -129,6 +129,23 @@ def auto_worlds(n_aircraft: int, cores: int | None = None) -> int:
     return max(1, min(n_aircraft, cores or 1))
 
 
+def batch_policy(pid: int) -> bool:
+    """Put process ``pid`` (and the threads it starts from now on) under Linux's SCHED_BATCH;
+    False where the platform or the kernel refuses (then nothing changes).
+
+    A swarm flying as fast as it can is one batch job of many processes in lockstep: each
+    exchange wakes the next process, and the kernel's wake-up preemption then switches to it
+    mid-send, only to switch back. A SCHED_BATCH task gets the same share of the CPU but does
+    not preempt on waking (sched(7)). Measured on the paper run (docs/architecture.md): the
+    autopilots' involuntary switches 16,000 -> 1,100, the real-time factor up 0.5-9 % in five
+    paired runs, the flight identical."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):  # not Linux, or the process is already gone
+        return False
+    return True
+
+
 class Launcher:
     def __init__(self, scenario_path: str, out_dir: Path, *, speed: float = 0.0,
                  ports: Ports | None = None, swarm: str = "aeroswarm", progress: bool = True,
@@ -185,6 +202,8 @@ class Launcher:
         p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              env=env)
         f.close()
+        if self.speed <= 0.0:
+            batch_policy(p.pid)
         proc = Proc(name, p, path)
         self.procs.append(proc)
         return proc
