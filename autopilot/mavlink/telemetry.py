@@ -62,6 +62,8 @@ class FrameDecoder:
 
     Each datagram is parsed on its own (a MAVLink frame never spans two UDP datagrams), so a
     truncated frame at the end of one datagram is counted bad and cannot hold the next back.
+    Plain datagrams (unsigned MAVLink 2, known messages, good CRCs) are read by pre-built
+    structs, the rest by pymavlink: the same frames either way.
     """
 
     def __init__(self, fields_of: frozenset[str] | None = None, *, structs: bool = True) -> None:
