@@ -405,6 +405,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=0.0,
                    help="pace against the wall clock (1 = real time for a human at a GCS)")
     _add_swarm_options(p, "where every autopilot sends GCS telemetry (QGroundControl's port)")
+    p.add_argument("--batch", action="store_true",
+                   help="run every process under Linux's SCHED_BATCH: no wake-up preemption "
+                        "between the lockstep's processes, a few percent faster flown as fast "
+                        "as it can (docs/architecture.md)")
     p.add_argument("--worlds", type=_worlds, default="auto", metavar="K|auto",
                    help="split the airframes over this many world processes (one core each); "
                         "auto (default): one per core, at most one per aircraft")
@@ -451,7 +455,7 @@ def _run_run(args: argparse.Namespace) -> int:
         if not args.host:
             raise ConfigError("--hosts: name this host with --host NAME")
         plan = hosts.load(args.hosts, load(scenario).n)
-    launcher = Launcher(scenario, Path(args.out), speed=args.speed,
+    launcher = Launcher(scenario, Path(args.out), speed=args.speed, batch=args.batch,
                         ports=Ports(args.port_offset, args.gcs_port), swarm=args.swarm,
                         duration_s=args.duration,
                         worlds=None if args.worlds == "auto" else args.worlds, host_plan=plan,

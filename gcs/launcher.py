@@ -138,7 +138,8 @@ def batch_policy(pid: int) -> bool:
     mid-send, only to switch back. A SCHED_BATCH task gets the same share of the CPU but does
     not preempt on waking (sched(7)). Measured on the paper run (docs/architecture.md): the
     autopilots' involuntary switches 16,000 -> 1,100, the real-time factor up 0.5-9 % in five
-    paired runs, the flight identical."""
+    paired runs, the flight identical. Not the default: it moves where faults that land at
+    wall-clock moments fall (the chaos suite's process run failed more often under it)."""
     try:
         os.sched_setscheduler(pid, os.SCHED_BATCH, os.sched_param(0))
     except (AttributeError, OSError):  # not Linux, or the process is already gone
@@ -152,8 +153,12 @@ class Launcher:
                  duration_s: float | None = None, extra_ap_params: dict[str, float] | None = None,
                  guided_at_s: float = 2.0, worlds: int | None = 1,
                  profile_dir: Path | None = None, host_plan: HostPlan | None = None,
-                 host: str | None = None, signing_keys: Path | None = None) -> None:
+                 host: str | None = None, signing_keys: Path | None = None,
+                 batch: bool = False) -> None:
         self.scenario_path = scenario_path
+        self.batch = batch
+        """Start every process under SCHED_BATCH (:func:`batch_policy`; ``aeroswarm run
+        --batch``)."""
         self.signing_keys = signing_keys
         """MAVLink 2 signing: a directory of key files, ``ap<i>.key`` per aircraft (created
         0600 when missing), given to aircraft i's autopilot and companion."""
@@ -202,7 +207,7 @@ class Launcher:
         p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              env=env)
         f.close()
-        if self.speed <= 0.0:
+        if self.batch:
             batch_policy(p.pid)
         proc = Proc(name, p, path)
         self.procs.append(proc)

@@ -1,5 +1,5 @@
-"""`aeroswarm run` flying as fast as it can puts its processes under SCHED_BATCH (real child
-processes, the kernel's own policy read back); paced against the wall clock, it does not."""
+"""`aeroswarm run --batch` puts its processes under SCHED_BATCH (real child processes, the
+kernel's own policy read back); without it they keep the default policy."""
 
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ ROOT = Path(__file__).parents[2]
 pytestmark = pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux only")
 
 
-@pytest.mark.parametrize(("speed", "policy"), [(0.0, "SCHED_BATCH"), (1.0, "SCHED_OTHER")])
-def test_a_run_as_fast_as_it_can_goes_batch(tmp_path: Path, speed: float, policy: str) -> None:
-    la = Launcher(str(ROOT / "scenarios" / "short.toml"), tmp_path, speed=speed, progress=False)
+@pytest.mark.parametrize(("batch", "policy"), [(True, "SCHED_BATCH"), (False, "SCHED_OTHER")])
+def test_a_batch_run_starts_its_processes_batch(tmp_path: Path, batch: bool, policy: str) -> None:
+    la = Launcher(str(ROOT / "scenarios" / "short.toml"), tmp_path, batch=batch, progress=False)
     child = la._start("sleeper", [sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         assert os.sched_getscheduler(child.popen.pid) == getattr(os, policy)
