@@ -302,17 +302,22 @@ def markdown(res: dict, prev: dict | None) -> str:
     base = next((r for r in rows if r["uavs"] == 5), None)
     if not any("companion_cpu_ms_per_step" in r for r in rows):
         return "\n".join(lines)  # results from before issue 7: no more tables
+    cut_km = float(COMPANION_PARAMS.defaults()["DMPC_CUTOFF_M"]) / 1000.0
+    starts100 = [u.position_ne_m for u in loads(flown_scenario(100, 20.0)).uavs]
+    width_km = max(math.dist(a, b) for a in starts100 for b in starts100) / 1000.0
+    near5, near100 = neighbours_in_cutoff(5), neighbours_in_cutoff(100)
     lines += ["", "Companions' cost per outer step (issue 7: at 100 aircraft within 2x of 5): "
               "companion CPU over the second half of the flight (after warm-up; the whole "
               "flight beside it) divided by the steps taken (one per aircraft per DMPC_TAU), "
               "which includes taking in every neighbour's plan over Zenoh; the DMPC "
               "itself only considers neighbours within DMPC_CUTOFF_M. The DMPC step p50 above "
               "is wall time and grows with the load on the two cores. `neighbours in cut-off`: "
-              "the mean number of other aircraft within DMPC_CUTOFF_M (3 km) of each at the "
-              "start (`bench_stack.neighbours_in_cutoff`). The generated 100-aircraft swarm is "
-              "8.6 km wide, so each aircraft has some 54 neighbours in range against 4 at 5 "
-              "aircraft: a companion that took in only the plans of those in range would still "
-              "take in 13 times as many."]
+              "the mean number of other aircraft within DMPC_CUTOFF_M "
+              f"({cut_km:.0f} km) of each at the start (`bench_stack.neighbours_in_cutoff`). "
+              f"The generated 100-aircraft swarm is {width_km:.1f} km wide, so each aircraft "
+              f"has some {near100:.0f} neighbours in range against {near5:.0f} at 5 aircraft: "
+              "a companion that took in only the plans of those in range would still take in "
+              f"{near100 / near5:.0f} times as many."]
     idle = res.get("zenoh_idle_ms_per_wall_s")
     if idle is None:
         lines += ["", "| aircraft | neighbours in cut-off | companion CPU ms per step, 2nd half "

@@ -8,6 +8,7 @@ speak MAVLink without importing pymavlink.
 
 from __future__ import annotations
 
+from collections.abc import Container
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -143,12 +144,18 @@ class _Layout:
         self.fields: tuple[tuple[str, int, int], ...] | None = (
             None if chars else tuple(declared))
         at = {name: k for name, k, _ in spec.fields}
-        self.time: int | None = None
-        self.scale = 1
-        if "time_boot_ms" in at:
-            self.time, self.scale = at["time_boot_ms"], 1000
-        elif "time_usec" in at:
-            self.time = at["time_usec"]
+        stamp = _time_field(at)
+        self.time: int | None = None if stamp is None else at[stamp[0]]
+        self.scale = 1 if stamp is None else stamp[1]
+
+
+def _time_field(names: Container[str]) -> tuple[str, int] | None:
+    """A message's own time stamp: the field among ``names`` and its scale to microseconds."""
+    if "time_boot_ms" in names:
+        return "time_boot_ms", 1000
+    if "time_usec" in names:
+        return "time_usec", 1
+    return None
 
 
 def _frame(m: Any, with_fields: bool = True) -> Frame:
@@ -157,12 +164,8 @@ def _frame(m: Any, with_fields: bool = True) -> Frame:
         d = m.to_dict()
         d.pop("mavpackettype", None)
         fields = {k: _plain(v) for k, v in d.items()}
-    names = m.get_fieldnames()
-    t: int | None = None
-    if "time_boot_ms" in names:
-        t = int(m.time_boot_ms) * 1000
-    elif "time_usec" in names:
-        t = int(m.time_usec)
+    stamp = _time_field(m.get_fieldnames())
+    t = None if stamp is None else int(getattr(m, stamp[0])) * stamp[1]
     return Frame(
         raw=bytes(m.get_msgbuf()),
         sysid=int(m.get_srcSystem()),
