@@ -358,8 +358,11 @@ def _run_companion(args: argparse.Namespace) -> int:
         comp.close()
         st = comp.stats
         fb = comp.planner.fallbacks if comp.planner else 0
-        log.info("companion %d: %d steps, %d fallbacks, %d neighbour timeouts, %d bad commands",
-                 i, st.steps, fb, st.neighbour_timeouts, st.bad_commands)
+        bs = bus.stats
+        log.info("companion %d: %d steps, %d fallbacks, %d neighbour timeouts, %d bad commands; "
+                 "%d plans received, %d bad, %d waits blocked", i, st.steps, fb,
+                 st.neighbour_timeouts, st.bad_commands, bs.received, bs.bad_payloads,
+                 bs.blocked)
     return 0
 
 

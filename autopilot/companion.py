@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import selectors
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,6 +28,10 @@ from autopilot.params import Param, ParamStore, ParamTable
 from autopilot.swarm_bus import SwarmBus
 
 log = logging.getLogger("aeroswarm.companion")
+
+FLYING_SELECT_S = 5.0
+"""Longest wait for a datagram once flying: a safety net only, nothing is due on the wall
+clock then (Companion.run)."""
 
 PROCESS_PARAMS = (
     Param("CMP_ALT_M", 300.0, "m", 10.0, 5000.0,
@@ -86,14 +91,22 @@ class Companion:
         self.reengagements = 0
         self._heard_disarmed = False
         """A disarmed HEARTBEAT was heard: this companion was there before the flight."""
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
 
     def stop(self) -> None:
         self._stop = True
         self.bus.interrupt()  # a step waiting for neighbours' plans must not hold up SIGTERM
+        try:
+            self._wake_w.send(b"x")  # ends the loop's select at once (a signal only retries it)
+        except OSError:
+            pass
 
     def run(self) -> None:
         sel = selectors.DefaultSelector()
         sel.register(self.link.sock, selectors.EVENT_READ)
+        sel.register(self._wake_r, selectors.EVENT_READ)
         last_hb = -1e9
         last_req = -1e9
         try:
@@ -108,9 +121,14 @@ class Companion:
                 if not self.link.interval_acked and now - last_req >= 0.5:
                     self.link.request_state_interval(self.tau_us)
                     last_req = now
-                # Flying, nothing here runs on the wall clock (states drive every step): wake
-                # rarely, as a swarm below real time would spend CPU per simulated second on it.
-                sel.select(0.5 if self.stats.steps and self.link.interval_acked else 0.1)
+                # Flying, nothing here runs on the wall clock: the autopilot's states drive
+                # every step, ground commands and plans are taken in at the next state, and
+                # stop() wakes the select. So it wakes only for datagrams: each wake-up of a
+                # process among hundreds costs ~0.2 ms of CPU on cold caches, and a 0.5 s
+                # timer made 11 of them per step at 100 aircraft (docs/performance.md).
+                sel.select(FLYING_SELECT_S if self.stats.steps and self.link.interval_acked
+                           else 0.1)
+                self.bus.poll()  # plans queue in Zenoh until taken in (SwarmBus.PLAN_QUEUE)
                 self._apply_commands()
                 states = self.link.poll()
                 self._observe_mode()
@@ -280,6 +298,8 @@ class Companion:
     def close(self) -> None:
         self.link.close()
         self.bus.close()
+        self._wake_r.close()
+        self._wake_w.close()
 
 
 @dataclass(frozen=True)

@@ -135,24 +135,99 @@ class BusStats:
     by_uav: dict[int, int] = field(default_factory=dict)
     cut_dropped: int = 0
     """Plans dropped because the fault layer cut the link to their sender."""
+    blocked: int = 0
+    """Times :meth:`SwarmBus.wait_for_plans` found a plan missing after taking in all that had
+    arrived, and blocked for the next sample."""
+
+
+PLAN_QUEUE = 1 << 14
+"""Plans a bus holds between two drains (a ring: the oldest go first when it is full, so that
+Zenoh's receiving thread never blocks on a bus nobody drains). A companion drains at every
+wake-up of its loop (at least every 0.5 s) and every step: 165 steps of a 100-aircraft swarm."""
+
+WAKE_S = 0.1
+"""Longest a :meth:`SwarmBus.wait_for_plans` stays blocked in Zenoh without looking at its
+deadline and at :meth:`SwarmBus.interrupt` (a signal handler runs only between two)."""
+
+
+class _Waker:
+    """Ends a blocked wait for plans at least every ``WAKE_S``: a thread that puts an empty
+    sample on the bus's own session-local key at every tick while a wait is blocked.
+
+    Zenoh's blocking ``recv`` has no timeout, and the thread blocked in it (the companion's
+    main thread) runs no signal handler until it returns. The thread ticks every ``WAKE_S``
+    while waits block, and parks after a tick that saw none: arming a parked waker wakes it,
+    arming a ticking one costs nothing, and an idle companion's waker sleeps (docs/zenoh.md
+    "Taking plans in")."""
+
+    def __init__(self, wake: Callable[[], None]) -> None:
+        self._wake = wake
+        self._mx = threading.Lock()
+        self._unpark = threading.Event()
+        self._parked = True
+        self._armed = False
+        self._blocked_since_tick = False
+        self._closed = False
+        self._thread: threading.Thread | None = None
+
+    def arm(self) -> None:
+        with self._mx:
+            self._armed = self._blocked_since_tick = True
+            if not self._parked:
+                return
+            self._parked = False
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="plan-waker",
+                                                daemon=True)
+                self._thread.start()
+            self._unpark.set()
+
+    def disarm(self) -> None:
+        self._armed = False
+
+    def _run(self) -> None:
+        while True:
+            self._unpark.wait()
+            self._unpark.clear()
+            while not self._closed:
+                time.sleep(WAKE_S)
+                with self._mx:
+                    if self._armed:
+                        self._blocked_since_tick = True
+                    elif not self._blocked_since_tick:
+                        self._parked = True  # no wait blocked over a whole tick
+                        break
+                    else:
+                        self._blocked_since_tick = False
+                        continue
+                self._wake()
+            if self._closed:
+                return
+
+    def close(self) -> None:
+        self._closed = True
+        self._unpark.set()
+        if self._thread is not None:
+            self._thread.join(2 * WAKE_S + 1.0)
 
 
 class SwarmBus:
-    """One companion's view of the swarm: publish its plan, keep every neighbour's latest."""
+    """One companion's view of the swarm: publish its plan, keep every neighbour's latest.
+
+    Plans are taken in by the thread that asks for them (:meth:`wait_for_plans`,
+    :meth:`neighbours`, :meth:`poll`), from a queue Zenoh fills without any Python thread:
+    a plan that arrives costs no thread wake-up (docs/zenoh.md "Taking plans in"). Liveliness,
+    commands and link cuts still come by callback, on Zenoh's threads.
+    """
 
     def __init__(self, swarm: str, uav_id: int, *, mode: str = "client",
                  connect: Sequence[str] = (DEFAULT_ROUTER,), listen: Sequence[str] = (),
-                 config_file: str | None = None,
-                 on_plan: Callable[[NeighbourPlan], None] | None = None,
-                 fault_keys: bool = False) -> None:
+                 config_file: str | None = None, fault_keys: bool = False) -> None:
         self.swarm = swarm
         self.uav_id = uav_id
         self.stats = BusStats()
-        self._on_plan_hook = on_plan
-        """Called on Zenoh's thread with every decoded neighbour plan."""
         self._lock = threading.Lock()
         self._interrupted = False
-        self._cond = threading.Condition(self._lock)
         self._plans: dict[int, NeighbourPlan] = {}
         self._history: dict[int, list[NeighbourPlan]] = {}
         """Each neighbour's last few plans: a step plans with the previous step's, even when a
@@ -161,12 +236,16 @@ class SwarmBus:
         self._cut: set[int] = set()
         """Peers whose link the fault layer cut: their plans and token are not seen."""
         self._commands: list[tuple[str, bytes]] = []
-        self._wake_on: int | None = None
-        """The aircraft whose plan the waiting check needs next (None: wake on every plan)."""
         self.session = zenoh.open(make_config(mode, connect, listen, config_file))
         self._pub = _declare_plan_publisher(self.session, plan_key(swarm, uav_id))
         self._status_pub = self.session.declare_publisher(status_key(swarm, uav_id))
-        self._sub = self.session.declare_subscriber(plan_key(swarm, "*"), self._on_plan)
+        self._sub = self.session.declare_subscriber(plan_key(swarm, "*"),
+                                                    zenoh.handlers.RingChannel(PLAN_QUEUE))
+        # An empty sample on a key the plan subscriber matches, delivered in this session only:
+        # what ends a wait blocked in the queue (a token, a link cut, the waker, interrupt()).
+        self._wake_pub = self.session.declare_publisher(
+            plan_key(swarm, f"wake{uav_id}"), allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._waker = _Waker(self._wake)
         self._cmd_sub = self.session.declare_subscriber(cmd_key(swarm, "**"), self._on_cmd)
         self._token = self.session.liveliness().declare_token(alive_key(swarm, uav_id))
         self._live_sub = self.session.liveliness().declare_subscriber(
@@ -178,48 +257,60 @@ class SwarmBus:
                                                            self._on_link_cut)
                            if fault_keys else None)
 
-    # -- callbacks, on Zenoh's threads ------------------------------------------------------
-    def _on_plan(self, sample: Any) -> None:
-        # Runs N - 1 times per outer step on Zenoh's thread, holding the GIL the companion's
-        # planner wants: one lock, no allocation or sort in the usual in-order case.
+    # -- plans in, on the asking thread -----------------------------------------------------
+    def _wake(self) -> None:
         try:
-            plan = wire.decode(NeighbourPlan, sample.payload.to_bytes())
-        except wire.WireError as exc:
-            with self._lock:
-                self.stats.bad_payloads += 1
-                self.stats.last_error = str(exc)
-            log.warning("dropped a plan on %s: %s", sample.key_expr, exc)
-            return
-        uav, t = plan.uav_id, plan.time_s
-        mine = uav == self.uav_id
-        with self._cond:
-            if uav in self._cut:
-                self.stats.cut_dropped += 1
-                return
-            stats = self.stats
-            stats.received += 1
-            stats.by_uav[uav] = stats.by_uav.get(uav, 0) + 1
-            if not mine:
-                old = self._plans.get(uav)
-                if old is None or t >= old.time_s:
-                    self._plans[uav] = plan
-                hist = self._history.get(uav)
-                if hist is None:
-                    self._history[uav] = [plan]
-                else:
-                    if t >= hist[-1].time_s:  # in order, as a neighbour publishes them
-                        hist.append(plan)
-                    else:  # after every plan of the same time, as a stable sort puts it
-                        bisect.insort_right(hist, plan, key=_time_of)
-                    if len(hist) > HISTORY:
-                        del hist[0]
-                # Wake the waiter only for the plan its check waits on (wait_for_plans): the
-                # other N - 2 arrivals of a step would each cost a thread switch for nothing.
-                if self._wake_on is None or self._wake_on == uav:
-                    self._cond.notify_all()
-        if self._on_plan_hook is not None and not mine:
-            self._on_plan_hook(plan)
+            self._wake_pub.put(b"")
+        except Exception:  # noqa: BLE001 - a closed session: nobody is waiting any more
+            pass
 
+    def _take(self, sample: Any) -> bool:
+        """Store one sample's plan (the caller holds the lock). False for a wake-up."""
+        payload = sample.payload.to_bytes()
+        if not payload:
+            return False  # _wake's: no plan
+        try:
+            plan = wire.decode(NeighbourPlan, payload)
+        except wire.WireError as exc:
+            self.stats.bad_payloads += 1
+            self.stats.last_error = str(exc)
+            log.warning("dropped a plan on %s: %s", sample.key_expr, exc)
+            return False
+        uav, t = plan.uav_id, plan.time_s
+        if uav in self._cut:
+            self.stats.cut_dropped += 1
+            return False
+        stats = self.stats
+        stats.received += 1
+        stats.by_uav[uav] = stats.by_uav.get(uav, 0) + 1
+        if uav == self.uav_id:
+            return True
+        old = self._plans.get(uav)
+        if old is None or t >= old.time_s:
+            self._plans[uav] = plan
+        hist = self._history.get(uav)
+        if hist is None:
+            self._history[uav] = [plan]
+        else:
+            if t >= hist[-1].time_s:  # in order, as a neighbour publishes them
+                hist.append(plan)
+            else:  # after every plan of the same time, as a stable sort puts it
+                bisect.insort_right(hist, plan, key=_time_of)
+            if len(hist) > HISTORY:
+                del hist[0]
+        return True
+
+    def poll(self) -> int:
+        """Take in every plan that has arrived (no wait); how many samples were read."""
+        recv = self._sub.try_recv
+        n = 0
+        with self._lock:
+            while (sample := recv()) is not None:
+                self._take(sample)
+                n += 1
+        return n
+
+    # -- callbacks, on Zenoh's threads ------------------------------------------------------
     def _on_cmd(self, sample: Any) -> None:
         topic = str(sample.key_expr).rsplit("/cmd/", 1)[-1]
         with self._lock:
@@ -238,13 +329,13 @@ class SwarmBus:
         if self.uav_id not in (a, b) or a == b:
             return
         peer = b if a == self.uav_id else a
-        with self._cond:
+        with self._lock:
             if cut:
                 self._cut.add(peer)
                 # What we had from it stays (its last plan, planned around as stale).
             else:
                 self._cut.discard(peer)
-            self._cond.notify_all()
+        self._wake()
         log.warning("uav %d: link to uav %d %s by the fault layer", self.uav_id, peer,
                     "cut" if cut else "restored")
 
@@ -253,12 +344,12 @@ class SwarmBus:
             uav = int(str(sample.key_expr).rsplit("/", 1)[-1])
         except ValueError:
             return
-        with self._cond:
+        with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(uav)
             else:
                 self._alive.discard(uav)
-            self._cond.notify_all()
+        self._wake()
 
     # -- the companion's side ---------------------------------------------------------------
     def publish(self, plan: NeighbourPlan) -> None:
@@ -279,6 +370,7 @@ class SwarmBus:
         than ``ahead_s`` newer: no lockstep neighbour is that far ahead, only one whose host
         flew on alone through a partition; then its oldest plan, so that it is still avoided
         while the clocks close up again."""
+        self.poll()
         with self._lock:
             if not_after_s is None:
                 return dict(self._plans)
@@ -311,10 +403,12 @@ class SwarmBus:
         not waited for; one that is alive but late makes this return False after ``timeout_s``
         (wall time) and the caller plans with the stale data, more carefully.
 
-        ``ready(plans, live)`` replaces the check: True when done; False to be checked again
-        at every plan's arrival; or the id of the aircraft whose plan it waits on, to be checked
-        again only when that one's plan arrives (a token coming or going, a link cut and
-        :meth:`interrupt` always wake it, and it is checked every 0.1 s whatever happens).
+        ``ready(plans, live)`` replaces the check: True when done, else False or the id of
+        the aircraft whose plan it waits on (either way checked again once more has arrived).
+        The plans are taken in here, on the calling thread: it drains what has arrived, checks,
+        and blocks in Zenoh's queue for the next sample; a token coming or going, a link cut,
+        :meth:`interrupt` and, every ``WAKE_S``, the waker end the block, so the deadline and an
+        interrupt are looked at at least that often.
         """
 
         def done() -> bool | int:
@@ -327,32 +421,39 @@ class SwarmBus:
                     return u
             return True
 
-        # Short waits, so a SIGTERM (interrupt()) ends the wait at once, not after timeout_s.
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            try:
-                while True:
-                    r = done()
-                    if r is True:
+        recv = self._sub.recv
+        try:
+            while True:
+                self.poll()
+                with self._lock:
+                    if done() is True:
                         return True
-                    self._wake_on = None if r is False else int(r)
-                    left = deadline - time.monotonic()
-                    if self._interrupted or left <= 0.0:
-                        return False
-                    self._cond.wait(min(left, 0.1))
-            finally:
-                self._wake_on = None
+                if self._interrupted or time.monotonic() >= deadline:
+                    return False
+                self.stats.blocked += 1
+                self._waker.arm()
+                sample = recv()  # blocks, GIL released, until a plan or a wake-up comes
+                self._waker.disarm()
+                with self._lock:
+                    self._take(sample)
+        finally:
+            self._waker.disarm()
 
     def interrupt(self) -> None:
         """End any wait_for_plans now and from now on (the process is stopping).
 
-        Safe from a signal handler: it only sets a flag, which the waiter polls.
+        Safe from a signal handler: it sets a flag, which the waiter looks at, and wakes it
+        (a waiter on another thread at once; one on the signal's own thread, blocked in
+        Zenoh, at the waker's next tick).
         """
         self._interrupted = True
+        self._wake()
 
     def close(self) -> None:
+        self._waker.close()
         for obj in (self._live_sub, self._token, self._cmd_sub, self._sub, self._pub,
-                    self._status_pub, self._fault_sub):
+                    self._status_pub, self._wake_pub, self._fault_sub):
             if obj is None:
                 continue
             try:

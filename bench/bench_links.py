@@ -218,7 +218,7 @@ class _Payload:
 
 
 class _Sample:
-    """What SwarmBus._on_plan reads of a Zenoh sample (its payload and key)."""
+    """What SwarmBus._take reads of a Zenoh sample (its payload and key)."""
 
     __slots__ = ("key_expr", "payload")
 
@@ -228,7 +228,8 @@ class _Sample:
 
 
 def on_plan_us(n: int = 100, steps: int = 300, port: int = 7447 + PORT_OFFSET + 20) -> float:
-    """CPU microseconds of one ``SwarmBus._on_plan`` (decode, lock, history), called directly.
+    """CPU microseconds of one ``SwarmBus._take`` (decode, history), called directly, as
+    ``SwarmBus.poll`` does (one lock for all the samples it finds).
 
     ``steps`` outer steps of n - 1 neighbours' plans, each step's in the same order; the bus
     (aircraft 0) is a peer session listening on loopback ``port``, connected to nothing.
@@ -242,10 +243,11 @@ def on_plan_us(n: int = 100, steps: int = 300, port: int = 7447 + PORT_OFFSET + 
         samples = [_Sample(plan_key("onplan", i), wire.encode(NeighbourPlan(
             i, float(k), (i * 100.0, 0.0), (30.0, 0.0), (i * 100.0 + 600.0, 0.0), k + 19.0,
             (30.0, 0.0), 12.0, 1.6))) for k in range(1, steps + 1) for i in range(1, n)]
-        on_plan = bus._on_plan
+        take = bus._take
         t = time.process_time()
-        for s in samples:
-            on_plan(s)
+        with bus._lock:
+            for s in samples:
+                take(s)
         cpu = time.process_time() - t
     finally:
         bus.close()
@@ -410,7 +412,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--zenoh-only", action="store_true", help="only the Zenoh latency")
     ap.add_argument("--receive", action="store_true",
                     help="only the CPU a SwarmBus spends per plan received (--sizes, --rate-hz, "
-                    "--duration, --port), and _on_plan's alone")
+                    "--duration, --port), and SwarmBus._take's alone")
     ap.add_argument("--sizes", default="10,50,100", help="aircraft counts (--zenoh-only)")
     ap.add_argument("--rate-hz", type=float, default=1.0, help="publish rate (--zenoh-only)")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per size")

@@ -54,6 +54,12 @@ SCENE_TOPIC = "/scene"
 SCENE_HEIGHT_M = 1000.0
 """Height of the obstacle cylinders drawn in the 3D scene."""
 RCVBUF_BYTES = 8 << 20
+GATHER_S = 0.005
+"""After taking in what arrived, the recorder sleeps this long before it looks again, so that
+the next wake-up finds a batch: waking once per datagram (some 4,000 a second from a paper swarm
+at 18x) cost it most of its CPU on cold caches (docs/performance.md). Frames then get their
+``/mavlink/raw`` receive time up to this much later; at 4,000 datagrams a second the socket
+holds some 20 of them meanwhile, far inside its buffer (``RCVBUF_BYTES``)."""
 
 RAW_SCHEMA_TEXT = (
     "MAVLink v1/v2 frame, raw bytes as received on the wire (header, payload, CRC, optional "
@@ -177,14 +183,18 @@ class Recorder:
         ``"zstd"``, ``"lz4"`` or ``"none"``.
     sim_epoch_ns
         Added to simulated times to make the decoded channels' ``log_time`` (0: pure sim time).
+    gather_s
+        Pause after each batch taken in (:data:`GATHER_S`; 0: wake for every datagram).
     """
 
     def __init__(self, out_path: str | Path, scenario: Scenario | None = None,
                  mavlink_listen: tuple[str, int] = DEFAULT_LISTEN,
                  zenoh_connect: Sequence[str] = (), swarm: str = "aeroswarm", *,
                  chunk_size: int = 1 << 20, chunk_interval_s: float = 1.0,
-                 compression: str = "zstd", sim_epoch_ns: int = 0) -> None:
+                 compression: str = "zstd", sim_epoch_ns: int = 0,
+                 gather_s: float = GATHER_S) -> None:
         self.out_path = Path(out_path)
+        self.gather_s = gather_s
         self.tlog_path = self.out_path.with_suffix(".tlog")
         self.stats_path = Path(str(self.out_path) + ".stats.json")
         self.scenario = scenario
@@ -291,6 +301,8 @@ class Recorder:
                     self._drain_socket()
                 self._drain_zenoh()
                 self._maybe_flush()
+                if self.gather_s > 0.0:
+                    self._stop.wait(self.gather_s)  # let the next batch gather (GATHER_S)
             self._drain_socket()
             if self._zsub is not None:  # samples still in flight: wait for 0.2 s of quiet
                 deadline = time.monotonic() + 2.0

@@ -55,6 +55,7 @@ def test_a_bad_payload_is_counted_not_raised(router):
         deadline = time.monotonic() + 5
         while bus.stats.bad_payloads < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
+            bus.poll()  # plans (good or bad) are taken in by the asking thread
         assert bus.stats.bad_payloads == 2
         assert bus.neighbours() == {}
     finally:
@@ -182,6 +183,7 @@ def test_plans_out_of_order_keep_the_newest_few_by_time_later_arrival_winning_ti
         deadline = time.monotonic() + 5
         while a.stats.by_uav.get(1, 0) < len(sent) and time.monotonic() < deadline:
             time.sleep(0.02)
+            a.poll()
         assert a.stats.by_uav[1] == len(sent)
         assert a.neighbours()[1] == tie
         assert a.neighbours(not_after_s=6.0)[1] == tie
@@ -211,3 +213,47 @@ def test_a_plan_publisher_publishes_as_a_swarm_bus_does(router):
         pub.close()
         sub.close()
         a.close()
+
+
+def test_plans_already_in_are_taken_without_blocking_and_a_missing_one_times_out(router):
+    a, b = SwarmBus("t9", 0, connect=[router]), SwarmBus("t9", 1, connect=[router])
+    try:
+        assert a.wait_for_plans(0.0, 5.0, ready=lambda p, live: live == {1})
+        b.publish(plan(1, 1.0))
+        deadline = time.monotonic() + 5
+        while 1 not in a.neighbours() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        blocked = a.stats.blocked
+        assert a.wait_for_plans(1.0, 5.0)
+        assert a.stats.blocked == blocked  # found in the queue: no blocking recv
+        # b alive, its plan for 2.0 never comes: the blocked wait ends at its deadline (the
+        # waker ends each block within WAKE_S), not later.
+        t0 = time.monotonic()
+        assert a.wait_for_plans(2.0, 0.5) is False
+        assert 0.5 <= time.monotonic() - t0 < 2.0
+        assert a.stats.blocked > blocked
+    finally:
+        a.close()
+        b.close()
+
+
+def test_a_bus_wakes_its_own_wait_without_telling_anyone(router):
+    # The wake-ups are empty samples on the bus's own plan-space key, session-local: another
+    # session subscribed to every plan hears the plans, never them.
+    heard: list[tuple[str, bytes]] = []
+    spy = KeySubscriber([plan_key("t10", "*")], lambda k, p: heard.append((k, p)),
+                        connect=[router])
+    a, b = SwarmBus("t10", 0, connect=[router]), SwarmBus("t10", 1, connect=[router])
+    try:
+        time.sleep(0.3)
+        assert a.wait_for_plans(0.0, 5.0, ready=lambda p, live: live == {1})
+        assert a.wait_for_plans(1.0, 0.35) is False  # blocked, woken by the waker
+        b.publish(plan(1, 1.0))
+        assert a.wait_for_plans(1.0, 5.0)
+        time.sleep(0.5)
+        assert [k for k, _ in heard] == [plan_key("t10", 1)]
+        assert all(p for _, p in heard)
+        assert a.stats.bad_payloads == 0
+    finally:
+        for c in (a, b, spy):
+            c.close()
