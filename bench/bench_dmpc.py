@@ -12,6 +12,9 @@ import sys
 import time
 from typing import Any
 
+import autopilot  # noqa: F401 - before numpy: one BLAS thread (autopilot/__init__.py)
+
+# isort: split
 import numpy as np
 
 from autopilot import _native

@@ -29,6 +29,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+import autopilot  # noqa: F401 - before numpy: one BLAS thread (autopilot/__init__.py)
+
+# isort: split
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
