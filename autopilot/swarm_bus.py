@@ -143,7 +143,9 @@ class BusStats:
 PLAN_QUEUE = 1 << 14
 """Plans a bus holds between two drains (a ring: the oldest go first when it is full, so that
 Zenoh's receiving thread never blocks on a bus nobody drains). A companion drains at every
-wake-up of its loop (at least every 0.5 s) and every step: 165 steps of a 100-aircraft swarm."""
+wake-up of its loop (every datagram from its autopilot, at least every
+``companion.FLYING_SELECT_S``) and every step; the ring holds 165 steps of a 100-aircraft
+swarm."""
 
 WAKE_S = 0.1
 """Longest a :meth:`SwarmBus.wait_for_plans` stays blocked in Zenoh without looking at its
