@@ -125,7 +125,7 @@ class Companion:
                 # every step, ground commands and plans are taken in at the next state, and
                 # stop() wakes the select. So it wakes only for datagrams: each wake-up of a
                 # process among hundreds costs ~0.2 ms of CPU on cold caches, and a 0.5 s
-                # timer made 11 of them per step at 100 aircraft (docs/performance.md).
+                # timer made 11 of them per step at 100 aircraft (docs/zenoh.md).
                 sel.select(FLYING_SELECT_S if self.stats.steps and self.link.interval_acked
                            else 0.1)
                 self.bus.poll()  # plans queue in Zenoh until taken in (SwarmBus.PLAN_QUEUE)

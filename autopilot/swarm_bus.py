@@ -302,15 +302,19 @@ class SwarmBus:
                 del hist[0]
         return True
 
-    def poll(self) -> int:
-        """Take in every plan that has arrived (no wait); how many samples were read."""
+    def _drain(self) -> int:
+        """Take in every sample waiting in the queue (the caller holds the lock)."""
         recv = self._sub.try_recv
         n = 0
-        with self._lock:
-            while (sample := recv()) is not None:
-                self._take(sample)
-                n += 1
+        while (sample := recv()) is not None:
+            self._take(sample)
+            n += 1
         return n
+
+    def poll(self) -> int:
+        """Take in every plan that has arrived (no wait); how many samples were read."""
+        with self._lock:
+            return self._drain()
 
     # -- callbacks, on Zenoh's threads ------------------------------------------------------
     def _on_cmd(self, sample: Any) -> None:
@@ -372,8 +376,8 @@ class SwarmBus:
         than ``ahead_s`` newer: no lockstep neighbour is that far ahead, only one whose host
         flew on alone through a partition; then its oldest plan, so that it is still avoided
         while the clocks close up again."""
-        self.poll()
         with self._lock:
+            self._drain()
             if not_after_s is None:
                 return dict(self._plans)
             out = {}
@@ -425,10 +429,13 @@ class SwarmBus:
 
         deadline = time.monotonic() + timeout_s
         recv = self._sub.recv
+        sample = None
         try:
             while True:
-                self.poll()
                 with self._lock:
+                    if sample is not None:
+                        self._take(sample)
+                    self._drain()
                     if done() is True:
                         return True
                 if self._interrupted or time.monotonic() >= deadline:
@@ -437,8 +444,6 @@ class SwarmBus:
                 self._waker.arm()
                 sample = recv()  # blocks, GIL released, until a plan or a wake-up comes
                 self._waker.disarm()
-                with self._lock:
-                    self._take(sample)
         finally:
             self._waker.disarm()
 

@@ -85,12 +85,17 @@ def flown_scenario(n: int, duration_s: float) -> str:
     return big_scenario(n) if n >= GENERATED_FROM else scenario(n, duration_s)
 
 
+def _starts(n: int) -> list[tuple[float, float]]:
+    """Where the n-aircraft run's aircraft start (north, east m)."""
+    return [u.position_ne_m for u in loads(flown_scenario(n, 20.0)).uavs]
+
+
 def neighbours_in_cutoff(n: int) -> float:
     """Mean number of other aircraft within DMPC_CUTOFF_M (its default) of each one at the
     start of the n-aircraft run: the neighbours a companion plans around, as against the
     n - 1 whose plans it takes in."""
     cut = float(COMPANION_PARAMS.defaults()["DMPC_CUTOFF_M"])
-    starts = [u.position_ne_m for u in loads(flown_scenario(n, 20.0)).uavs]
+    starts = _starts(n)
     near = sum(1 for a, b in itertools.permutations(starts, 2)
                if math.dist(a, b) <= cut)
     return near / len(starts)
@@ -303,9 +308,11 @@ def markdown(res: dict, prev: dict | None) -> str:
     if not any("companion_cpu_ms_per_step" in r for r in rows):
         return "\n".join(lines)  # results from before issue 7: no more tables
     cut_km = float(COMPANION_PARAMS.defaults()["DMPC_CUTOFF_M"]) / 1000.0
-    starts100 = [u.position_ne_m for u in loads(flown_scenario(100, 20.0)).uavs]
+    starts100 = _starts(100)
     width_km = max(math.dist(a, b) for a in starts100 for b in starts100) / 1000.0
-    near5, near100 = neighbours_in_cutoff(5), neighbours_in_cutoff(100)
+    # Each size's scenario generated once (the 100-aircraft one is the slowest to make).
+    near = {n: neighbours_in_cutoff(n) for n in {5, 100, *(int(r["uavs"]) for r in rows)}}
+    near5, near100 = near[5], near[100]
     lines += ["", "Companions' cost per outer step (issue 7: at 100 aircraft within 2x of 5): "
               "companion CPU over the second half of the flight (after warm-up; the whole "
               "flight beside it) divided by the steps taken (one per aircraft per DMPC_TAU), "
@@ -349,7 +356,7 @@ def markdown(res: dict, prev: dict | None) -> str:
             continue
         ratio = (f"{v / base['companion_cpu_ms_per_step']:.2f}x"
                  if base and base.get("companion_cpu_ms_per_step") else "")
-        line = (f"| {r['uavs']} | {neighbours_in_cutoff(r['uavs']):.1f} | {v:.1f} | {ratio} | "
+        line = (f"| {r['uavs']} | {near[int(r['uavs'])]:.1f} | {v:.1f} | {ratio} | "
                 f"{r.get('companion_cpu_ms_per_step_all', math.nan):.1f} |")
         if idle is not None:
             li = less_idle(r)

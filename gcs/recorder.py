@@ -57,7 +57,7 @@ RCVBUF_BYTES = 8 << 20
 GATHER_S = 0.005
 """After taking in what arrived, the recorder sleeps this long before it looks again, so that
 the next wake-up finds a batch: waking once per datagram (some 4,000 a second from a paper swarm
-at 18x) cost it most of its CPU on cold caches (docs/performance.md). Frames then get their
+at 18x) cost it most of its CPU on cold caches (docs/telemetry.md). Frames then get their
 ``/mavlink/raw`` receive time up to this much later; at 4,000 datagrams a second the socket
 holds some 20 of them meanwhile, far inside its buffer (``RCVBUF_BYTES``)."""
 
