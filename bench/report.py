@@ -13,7 +13,12 @@ Written by `make bench` (`bench/run.py`) from `bench/results/*.json`; do not edi
 Numbers are measured on this project's CI-class machine (2 cores, 24 GiB, no GPU). Where a
 previous run exists (`bench/results/*.prev.json`), its figure stands beside the new one
 ("previous -> now"); the date line under each table says when "now" was measured. A difference
-between the two is not necessarily a code change: the earlier run may have shared the machine.
+between the two is not necessarily a code change: the earlier run may have shared the machine,
+or run on another one. So each suite also times three fixed workloads before it starts
+(`bench/run.py` `speed`: a pure-Python loop, a small numpy step, a ping-pong between two
+processes), shown as "speed" in its date line: where those differ between "previous" and "now",
+so may every figure of the suite, whatever the code did. (Runs before 2026-12-21 lack them; they
+ran on an Intel Xeon, the later ones on an AMD EPYC.)
 """
 
 
@@ -37,14 +42,24 @@ def render(results: Path) -> str:
         # Where "previous" ran matters as much as when: a run on another machine is no A/B.
         pm = prev.get("machine", {}) if prev else {}
         before = (f" Previous figures: {pm['date']} on {pm['cpu']} ({pm['cores']} cores), commit "
-                  f"{pm['commit']}." if pm else "")
+                  f"{pm['commit']}{_speed(pm)}." if pm else "")
         out.append(f"\n_Measured {m['date']} on {m['cpu']} ({m['cores']} cores), Python "
                    f"{m['python']}, commit {m['commit']}"
                    f"{', eclipse-zenoh ' + m['zenoh'] if 'zenoh' in m else ''}"
-                   f"{', quick run' if cur['quick'] else ''}."
+                   f"{', quick run' if cur['quick'] else ''}{_speed(m)}."
                    f"{before} Reproduce: `make bench` or "
                    f"`.venv/bin/python bench/run.py {name}`._\n")
     return "\n".join(out)
+
+
+def _speed(m: dict[str, Any]) -> str:
+    """The machine's speed figures of a run (bench/run.py ``speed``), or nothing before they
+    were taken."""
+    sp = m.get("speed")
+    if not sp:
+        return ", speed not taken"
+    return (f", speed: Python loop {sp['python_ms']:.0f} ms, numpy step {sp['numpy_us']:.1f} us, "
+            f"process ping-pong {sp['pingpong_us']:.1f} us")
 
 
 def pair(prev: float | None, now: float, fmt: str = "{:.1f}") -> str:
