@@ -263,20 +263,33 @@ def region_vertices(H: Array, h: Array, tol: float = 1e-7) -> Array:
     Small problems only (O(m^3)); used by tests, docs and the fallback's sampling. Returns an
     ``(n, 2)`` array sorted by angle about the centroid, empty when the region is empty.
     """
-    pts: list[Array] = []
-    n = H.shape[0]
+    # Plain floats: the fallback calls this every time it samples B (m ~ 10 rows, 45 pairs),
+    # and numpy's per-call cost (a 2x2 solve, a product and a test per pair) was ~2 ms of it.
+    rows = [(float(g0), float(g1), float(hv), tol * (1.0 + abs(float(hv))))
+            for (g0, g1), hv in zip(np.asarray(H, dtype=float).reshape(-1, 2).tolist(),
+                                    np.asarray(h, dtype=float).reshape(-1).tolist(),
+                                    strict=True)]
+    pts: list[tuple[float, float]] = []
+    n = len(rows)
     for a in range(n):
+        a0, a1, ha, _ = rows[a]
         for b in range(a + 1, n):
-            M = H[[a, b]]
-            det = float(M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0])
+            b0, b1, hb, _ = rows[b]
+            det = a0 * b1 - a1 * b0
             if abs(det) < 1e-12:
                 continue
-            z = np.asarray(np.linalg.solve(M, h[[a, b]]), dtype=float)
-            if np.all(H @ z <= h + tol * (1.0 + np.abs(h))):
-                pts.append(z)
+            z0, z1 = (ha * b1 - a1 * hb) / det, (a0 * hb - ha * b0) / det  # Cramer's rule
+            ok = True
+            for g0, g1, hv, tl in rows:
+                if not g0 * z0 + g1 * z1 <= hv + tl:  # False for a NaN too
+                    ok = False
+                    break
+            if ok:
+                pts.append((z0, z1))
     if not pts:
         return np.zeros((0, 2))
-    V = np.asarray(np.unique(np.round(np.vstack(pts), 9), axis=0), dtype=float)
+    # Distinct rounded rows in lexicographic order, as np.unique(axis=0) (which costs ~50x).
+    V = np.array(sorted(set(map(tuple, np.round(np.array(pts), 9).tolist()))), dtype=float)
     c = V.mean(axis=0)
     order = np.argsort(np.arctan2(V[:, 1] - c[1], V[:, 0] - c[0]))
     return np.asarray(V[order], dtype=float)

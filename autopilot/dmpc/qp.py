@@ -553,6 +553,78 @@ class PlanarSolver:
             z0, z1, clamp = (hk * a1 - hj * g1) / dd, (g0 * hj - a0 * hk) / dd, j
         return PlanarState(st.data, z0, z1, line, clamp, rows, None, "")
 
+    def solve_soft(self, H: tuple[float, float, float], f: tuple[float, float],
+                   hard: Sequence[tuple[float, float, float]],
+                   soft: Sequence[tuple[float, float, float]], weight: float
+                   ) -> tuple[float, float, float] | None:
+        """``min 1/2 z'Hz + f'z + 1/2 weight s^2`` over ``(z, s)``, rows ``hard`` (``g . z <=
+        h``, as ``(g0, g1, h)``) and ``soft`` (``g . z <= h + s``), ``s >= 0``: one slack shared
+        by the soft rows (the waypoint QP's soft look-ahead). Returns ``(z0, z1, s)``, or None
+        when no point meets the hard rows (or the data are not finite / H not definite).
+
+        Exact, by Seidel's method one dimension up: take the rows (``s >= 0`` first) one by
+        one, keeping the optimum of those taken; a row that the optimum breaks holds with
+        equality at the next one (the cost is strictly convex), so that is the optimum on the
+        row's plane within the earlier rows, a QP in two unknowns for :meth:`add_rows`:
+        - a hard row ``g . z = h``: ``z = c + t d`` along its line, ``(t, s)`` free, the cost
+          ``1/2 (d'Hd) t^2 + d'(Hc + f) t + 1/2 weight s^2``;
+        - a soft row: ``s = g . z - h``, ``z`` free, the cost
+          ``1/2 z'(H + weight g g')z + (f - weight h g)'z``.
+
+        Plain floats, as :meth:`add_rows`: three unknowns and 10 to 40 rows cost DAQP through
+        arrays several times the arithmetic (checked against DAQP in
+        ``tests/unit/test_dmpc_planar.py``)."""
+        p00, p01, p11 = H
+        f0, f1 = f
+        if not (math.isfinite(weight) and weight > 0.0):
+            return None
+        st0 = self.begin(H, f)
+        if st0.status is not None:
+            return None
+        _, _, _, _, _, _, _, _, u0, u1 = st0.data
+        # Rows (a0, a1, a_s, b): a0 z0 + a1 z1 + a_s s <= b; a_s is 0 (hard) or -1 (soft).
+        rows: list[tuple[float, float, float, float]] = [(0.0, 0.0, -1.0, 0.0)]
+        rows += [(g0, g1, 0.0, hv) for g0, g1, hv in hard]
+        rows += [(g0, g1, -1.0, hv) for g0, g1, hv in soft]
+        x0, x1, xs = u0, u1, 0.0  # the unconstrained optimum: s = 0
+        for k in range(1, len(rows)):
+            g0, g1, gs, hk = rows[k]
+            r = g0 * x0 + g1 * x1 + gs * xs - hk
+            if -math.inf < r < math.inf and r <= PLANAR_TOL * (1.0 + abs(hk)):
+                continue
+            if not math.isfinite(r):
+                return None
+            sub: list[tuple[float, float, float, int]] = []
+            if gs == 0.0:  # on the line g . z = h; unknowns (t, s)
+                nn = g0 * g0 + g1 * g1
+                if not nn > 0.0:
+                    return None  # a zero row violated: 0 <= h < 0
+                n = math.sqrt(nn)
+                d0, d1 = -g1 / n, g0 / n
+                c0, c1 = g0 * hk / nn, g1 * hk / nn
+                hd0, hd1 = p00 * d0 + p01 * d1, p01 * d0 + p11 * d1
+                H2 = (d0 * hd0 + d1 * hd1, 0.0, weight)
+                f2 = (d0 * (p00 * c0 + p01 * c1 + f0) + d1 * (p01 * c0 + p11 * c1 + f1), 0.0)
+                for j in range(k):
+                    a0, a1, a_s, b = rows[j]
+                    sub.append((a0 * d0 + a1 * d1, a_s, b - (a0 * c0 + a1 * c1), j))
+                y = self.point(self.add_rows(self.begin(H2, f2), sub))
+                if y is None:
+                    return None
+                x0, x1, xs = c0 + y[0] * d0, c1 + y[0] * d1, y[1]
+            else:  # soft: s = g . z - h; unknowns z
+                H2 = (p00 + weight * g0 * g0, p01 + weight * g0 * g1, p11 + weight * g1 * g1)
+                f2 = (f0 - weight * hk * g0, f1 - weight * hk * g1)
+                for j in range(k):
+                    a0, a1, a_s, b = rows[j]
+                    sub.append((a0 - a_s * gs * g0, a1 - a_s * gs * g1, b - a_s * gs * hk, j))
+                y = self.point(self.add_rows(self.begin(H2, f2), sub))
+                if y is None:
+                    return None
+                x0, x1 = y
+                xs = g0 * x0 + g1 * x1 - hk
+        return x0, x1, max(0.0, xs)
+
     def point(self, st: PlanarState) -> tuple[float, float] | None:
         """The optimum of a state, or None (infeasible, failed, non-finite): :meth:`result`
         without its bookkeeping (multipliers, objective), for callers that want the point."""

@@ -105,7 +105,7 @@ PARAMS = (
     Param("DMPC_WP_SOLVER", SOLVERS.index(PLANAR), "", 0, len(SOLVERS) - 1,
           "QP solver of the waypoint step: " + ", ".join(
               f"{k} {n}" for k, n in enumerate(SOLVERS)) + " (0-3 as DMPC_SOLVER; "
-          f"{SOLVERS.index(PLANAR)} the exact two-variable solver, DAQP for the soft "
+          f"{SOLVERS.index(PLANAR)} the exact solver of two unknowns, and of the soft "
           "look-ahead QP's three).", int),
     Param("DMPC_FORM_LEAD", 1, "", 0, 1,
           "1: advance the leader's point in (4) to the new point's time and lead it by the "
@@ -690,9 +690,6 @@ class _Stages:
         self.theta, self.psi_look, self.r_turn = theta, psi_look, r_turn
         # Slices by (look_obs, look_e), with whether none of their look-ahead rows can bind.
         self.slice_cache: dict[tuple[bool, bool], tuple[list[_Rows], bool]] = {}
-        # The soft look-ahead QP has a slack, three unknowns: a general back end for it (made
-        # when first needed: most steps never get there).
-        self.soft_solvers: list[QPSolver] = []
 
     def cost(self, w: Array) -> float:
         """The cost of (2)/(3) at ``w`` (``c = (p00, p01, p11, q0, q1)``)."""
@@ -746,12 +743,13 @@ class _Stages:
         for extra in slices:
             if soft and len(extra.labels) > 2:
                 # The look-ahead rows (not the slice's two direction rows) with one slack,
-                # heavily penalised: the turn that comes closest to having the room.
-                if not self.soft_solvers:
-                    self.soft_solvers.append(make_solver("daqp", persistent=False)
-                                             if self.cfg.solver == PLANAR else self.sq.solver)
-                got_s = _solve_soft(self.sq.P, self.sq.q, rows, extra, self.soft_solvers[0],
-                                    self.sq.clock, self.soft_weight, self.d_hi)
+                # heavily penalised: the turn that comes closest to having the room. Three
+                # unknowns: exact2d's own method, else the step's back end through arrays.
+                got_s = (_solve_soft_planar(self.sq.planar, self.c, rows, extra, self.sq.clock,
+                                            self.soft_weight, self.d_hi)
+                         if self.sq.planar is not None else
+                         _solve_soft(self.sq.P, self.sq.q, rows, extra, self.sq.solver,
+                                     self.sq.clock, self.soft_weight, self.d_hi))
                 if got_s is not None:
                     w, sl = got_s
                     c_ = self.cost(w) + 0.5 * self.soft_weight * sl * sl
@@ -1421,6 +1419,25 @@ def _solve_soft(P: Array, q: Array, rows: _Rows, soft: _Rows, solver: QPSolver,
     return np.asarray(x[:2], dtype=float), max(0.0, float(x[2]))
 
 
+def _solve_soft_planar(planar: PlanarSolver, c: tuple[float, float, float, float, float],
+                       rows: _Rows, soft: _Rows, clock: list[float], weight: float, r_b: float
+                       ) -> tuple[Array, float] | None:
+    """:func:`_solve_soft` by the exact planar method (:meth:`PlanarSolver.solve_soft`), in
+    plain floats: ``c = (p00, p01, p11, q0, q1)`` the step's cost, rows that hold everywhere
+    in B (radius ``r_b``) left out as there."""
+    t0 = planar.clock()
+    hard = [(g[0], g[1], hv) for g, hv in zip(rows.G, rows.h, strict=True)
+            if _binds(g, hv, r_b)]
+    hard += [(g[0], g[1], hv) for g, hv in zip(soft.G[:2], soft.h[:2], strict=True)]
+    loose = [(g[0], g[1], hv) for g, hv in zip(soft.G[2:], soft.h[2:], strict=True)
+             if _binds(g, hv, r_b)]
+    got = planar.solve_soft((c[0], c[1], c[2]), (c[3], c[4]), hard, loose, weight)
+    clock[0] += planar.clock() - t0
+    if got is None:
+        return None
+    return np.array([got[0], got[1]]), got[2]
+
+
 def _max_turn_in(G: Sequence[tuple[float, float]], h: Sequence[float], theta: float,
                  psi: float, n: int = 16) -> float:
     """Largest turn ``phi <= psi`` (both sides: the smaller) for which the ray at
@@ -1572,12 +1589,21 @@ def _fallback(
     # sample outside every hazard wins; within it, samples that also satisfy (1d) (the MPC can
     # track them) first; of those the largest clearance from the nearest hazard. With no sample
     # outside even the true circles, the largest clearance from them (a max-min).
-    samples = [geo.region_vertices(Gb, hb)]
-    for ang in np.linspace(theta - psi, theta + psi, 25):
-        uu = geo.unit(float(ang))
-        iv = _ray_interval(b_rows, float(uu[0]), float(uu[1]))
+    # The rays' samples in one array expression (linspace with arrays of ends gives each
+    # ray's points exactly as one linspace per ray did, at a 25th of the calls).
+    dirs: list[tuple[float, float]] = []
+    ends: list[tuple[float, float]] = []
+    for ang in np.linspace(theta - psi, theta + psi, 25).tolist():
+        u0, u1 = math.cos(ang), math.sin(ang)  # geo.unit, as floats
+        iv = _ray_interval(b_rows, u0, u1)
         if iv is not None:
-            samples.append(np.linspace(iv[0], iv[1], 9)[:, None] * uu[None, :])
+            dirs.append((u0, u1))
+            ends.append(iv)
+    samples = [geo.region_vertices(Gb, hb)]
+    if dirs:
+        E = np.array(ends)
+        T = np.linspace(E[:, 0], E[:, 1], 9, axis=1)  # (rays, 9)
+        samples.append((T[:, :, None] * np.array(dirs)[:, None, :]).reshape(-1, 2))
     S = np.vstack([s for s in samples if s.size] + [straight[None, :]])
     in_z = np.ones(S.shape[0], dtype=bool)
     if rows_z is not None and rows_z.labels:

@@ -243,3 +243,80 @@ def test_a_non_finite_row_fails_rather_than_being_taken_as_met() -> None:
                                                                (*bad, 1)])
         assert res.status is SolveStatus.FAILED, bad
         assert "non-finite" in res.message
+
+
+def _soft_as_qp(H, f, hard, soft, weight) -> QPProblem:
+    """The soft look-ahead QP (PlanarSolver.solve_soft) as a general QP in (z0, z1, s)."""
+    A = [[0.0, 0.0, -1.0]] + [[g0, g1, 0.0] for g0, g1, _ in hard] + [
+        [g0, g1, -1.0] for g0, g1, _ in soft]
+    h = [0.0] + [hv for *_, hv in hard] + [hv for *_, hv in soft]
+    p00, p01, p11 = H
+    P = [[p00, p01, 0.0], [p01, p11, 0.0], [0.0, 0.0, weight]]
+    return _problem(P, [*f, 0.0], A, h)
+
+
+def test_soft_qp_matches_its_closed_form_with_one_soft_row() -> None:
+    """``H = p I``, one soft row broken by the unconstrained optimum ``u``: the slack is
+    ``(g . u - h) / (1 + weight |g|^2 / p)`` and ``z = u - weight s g / p`` (the KKT point)."""
+    p, f, g, hv, weight = 3.0, (-30.0, 12.0), (0.6, 0.8), 1.0, 50.0
+    u = np.array(f) / -p
+    s = (np.dot(g, u) - hv) / (1.0 + weight * np.dot(g, g) / p)
+    assert s > 0.0
+    got = PlanarSolver().solve_soft((p, 0.0, p), f, [], [(*g, hv)], weight)
+    assert got is not None
+    np.testing.assert_allclose(got, [*(u - weight * s * np.array(g) / p), s], rtol=1e-12)
+    # Met by u already: no slack, u itself.
+    got = PlanarSolver().solve_soft((p, 0.0, p), f, [], [(*g, 100.0)], weight)
+    assert got == (u[0], u[1], 0.0)
+
+
+def test_soft_qp_same_optimum_as_daqp_on_random_problems() -> None:
+    """Random strictly convex costs, hard rows around a point that meets them (or not), soft
+    rows anywhere and weights from 1 to 1e8 (the waypoint layer's is ~1e7): the same verdict
+    and optimum as DAQP on the same problem in three unknowns."""
+    rng = np.random.default_rng(11)
+    ours = PlanarSolver()
+    optimal = infeasible = slack = 0
+    for k in range(1500):
+        L = rng.normal(size=(2, 2))
+        P = L @ L.T + rng.uniform(0.01, 2.0) * np.eye(2)
+        H = (float(P[0, 0]), float(P[0, 1]), float(P[1, 1]))
+        f = tuple(float(v) for v in rng.normal(size=2) * rng.choice([1.0, 30.0, 300.0]))
+        x0 = rng.normal(size=2) * 20.0
+        m_h, m_s = int(rng.integers(0, 30)), int(rng.integers(1, 8))
+        Gh = rng.normal(size=(m_h, 2)) * rng.uniform(0.1, 10.0, size=(m_h, 1))
+        hh = Gh @ x0 + (rng.exponential(5.0, size=m_h) if k % 3 else rng.normal(size=m_h) * 10)
+        Gs = rng.normal(size=(m_s, 2))
+        hs = rng.normal(size=m_s) * 30.0
+        hard = [(float(a), float(b), float(c)) for (a, b), c in zip(Gh, hh, strict=True)]
+        soft = [(float(a), float(b), float(c)) for (a, b), c in zip(Gs, hs, strict=True)]
+        weight = float(10.0 ** rng.uniform(0.0, 8.0))
+        prob = _soft_as_qp(H, f, hard, soft, weight)
+        got = ours.solve_soft(H, f, hard, soft, weight)
+        ref = make_solver("daqp").solve(prob)
+        assert (got is not None) == (ref.status is SolveStatus.OPTIMAL), (k, ref.message)
+        if k % 3:  # x0 meets every hard row: never infeasible
+            assert got is not None, k
+        if got is None:
+            infeasible += 1
+            continue
+        optimal += 1
+        slack += got[2] > 1e-9
+        assert ref.solution is not None and ref.objective is not None
+        scale = 1.0 + float(np.max(np.abs(ref.solution)))
+        assert np.max(np.abs(np.array(got) - ref.solution)) <= 1e-6 * scale, (k, weight)
+        assert prob.violation(np.array(got)) <= 1e-8 * scale
+        obj = 0.5 * np.array(got) @ prob.H @ np.array(got) + prob.f @ np.array(got)
+        assert obj <= ref.objective + 1e-7 * (1.0 + abs(ref.objective))
+    assert optimal > 900 and infeasible > 100 and slack > 300
+
+
+def test_soft_qp_refuses_bad_data_without_raising() -> None:
+    sv = PlanarSolver()
+    assert sv.solve_soft((1.0, 0.0, 1.0), (0.0, 0.0), [(1.0, 0.0, -1.0), (-1.0, 0.0, -1.0)],
+                         [(0.0, 1.0, 0.0)], 10.0) is None  # z0 <= -1 and z0 >= 1
+    assert sv.solve_soft((1.0, 0.0, 1.0), (math.nan, 0.0), [], [(1.0, 0.0, 0.0)], 10.0) is None
+    assert sv.solve_soft((1.0, 0.0, 1.0), (0.0, 0.0), [(math.inf, 0.0, -1.0)], [], 10.0) is None
+    assert sv.solve_soft((1.0, 2.0, 1.0), (0.0, 0.0), [], [(1.0, 0.0, 0.0)], 10.0) is None
+    assert sv.solve_soft((1.0, 0.0, 1.0), (0.0, 0.0), [], [(1.0, 0.0, -1.0)], 0.0) is None
+    assert sv.solve_soft((1.0, 0.0, 1.0), (0.0, 0.0), [(0.0, 0.0, -1.0)], [], 10.0) is None
