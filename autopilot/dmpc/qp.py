@@ -195,9 +195,9 @@ class DaqpSolver:
     """Persistent DAQP workspace (``daqp.Model``): setup once, then update f and bounds.
 
     With ``persistent=False`` every solve is one ``daqp.solve`` call and nothing is kept: for
-    QPs whose rows change from one solve to the next (the waypoint QP's soft stage, the tube
-    MPC's keep-out rows), where setting up a workspace to compare and keep cost ~9x the solve
-    (48 against 5 us for three unknowns and 20 rows, measured)."""
+    QPs whose rows change from one solve to the next (the waypoint QPs with a DAQP back end,
+    the tube MPC's keep-out rows), where setting up a workspace to compare and keep cost ~9x
+    the solve (48 against 5 us for three unknowns and 20 rows, measured)."""
 
     clock: Clock = time.perf_counter
     settings: dict[str, float] = field(default_factory=dict)
@@ -617,7 +617,7 @@ class PlanarSolver:
                 f2 = (f0 - weight * hk * g0, f1 - weight * hk * g1)
                 for j in range(k):
                     a0, a1, a_s, b = rows[j]
-                    sub.append((a0 - a_s * gs * g0, a1 - a_s * gs * g1, b - a_s * gs * hk, j))
+                    sub.append((a0 + a_s * g0, a1 + a_s * g1, b + a_s * hk, j))
                 y = self.point(self.add_rows(self.begin(H2, f2), sub))
                 if y is None:
                     return None
