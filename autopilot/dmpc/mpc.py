@@ -229,6 +229,10 @@ KEEP_OUT_TOL_M = 0.05
 """How far inside a keep-out circle a plan may be (rounding, the solver's tolerance) before
 the QP is solved again with the circle's rows."""
 
+_ONE = np.ones(1)
+_ONE.setflags(write=False)
+"""The constant input of :meth:`TubeMPC._explicit`'s product."""
+
 
 def half_directions(m: int) -> FloatArray:
     """Unit 2-D directions at ``2 pi k / m``, ``k < m/2``: one of each +- pair of an m-gon."""
@@ -470,6 +474,12 @@ class TubeMPC:
         self._reach_m = math.sqrt(2.0) * cfg.dz
         self._F: FloatArray | None = None
         """``_M`` composed with the reference layer's map (:meth:`bind_reference`)."""
+        self._E: FloatArray | None = None
+        """The unconstrained region's law (:meth:`_explicit_map`), once the map is bound."""
+        self._E_rows = (0, 0, 0)
+        """Where ``_E``'s blocks end: the constraint rows, the plan's, the applied input's."""
+        self.explicit_steps = 0
+        """Steps settled in the unconstrained region, with no QP solve (:meth:`_explicit`)."""
         # Read-only: the solver keeps its factorisation while it is handed the same objects.
         for a in (self._H, self._Acon):
             a.setflags(write=False)
@@ -529,6 +539,54 @@ class TubeMPC:
         if wm.ndim != 2 or wm.shape[0] < nr:
             raise ValueError(f"want a window map with at least {nr} rows, got {wm.shape}")
         self._F = np.ascontiguousarray(np.hstack([self._M[:, :NX], self._M[:, NX:] @ wm[:nr]]))
+        self._E = self._explicit_map(wm[:nr])
+
+    def _explicit_map(self, wm: FloatArray) -> FloatArray | None:
+        """The step's law where no row of (15) is active, as one matrix on ``[x; s; 1]``.
+
+        The QP's unconstrained minimiser ``c* = -H^-1 f`` is linear in ``v = [x; s]`` (``f``
+        is, through ``F``), and so is all that a step makes of it: the rows' values ``A c* +
+        const``, the plan ``x^, u^`` (the window ``wm v`` plus ``Y = Ly c* + yoff``), the
+        applied input (19) before its clip, the clip's polygon values, and ``C Y`` with ``C'C
+        = W`` (the cost (15) is ``|C Y|^2``). A strictly convex QP whose unconstrained
+        minimiser meets every row has it for its solution (no row active): there the MPC is
+        this matrix, the region of the explicit MPC where the unconstrained law holds (with
+        the default weights, the LQ law). 80 % of the bench flight's steps are there; one
+        product settles them where the QP's data, a back end's call and the plan's assembly
+        took some 35 small numpy calls. The constraint rows are scaled to ``|row| <= 1``
+        (centred on the middle of their bounds). None when a row has no room (lo = hi) or an
+        infinite bound: such a problem always goes to the QP."""
+        assert self._F is not None
+        n, ny, nf = self.N, self._ny, self._nf
+        F = self._F
+        nv = F.shape[1]
+        half = 0.5 * (self._hi0 - self._lo0)
+        mid = 0.5 * (self._hi0 + self._lo0)
+        if not (np.isfinite(half).all() and np.isfinite(mid).all() and (half > 0.0).all()):
+            return None
+        try:
+            chol = np.linalg.cholesky(self._H)
+        except np.linalg.LinAlgError:
+            return None
+        U = -scipy.linalg.cho_solve((chol, True), F[ny:ny + nf])  # c* = U v
+        Ec = self._Acon @ U + F[ny + nf:]  # A c* + const: the rows' values
+        EY = self._Ly @ U + F[:ny]  # Y = [D; V]
+        Exu = EY + np.hstack([np.zeros((wm.shape[0], NX)), wm])  # [vec x^; vec u^]
+        nD = (n + 1) * NX
+        Eu = Exu[nD:nD + NU] + self.K @ (np.eye(NX, nv) - Exu[:NX])  # u^_0 + K (x - x^_0)
+        lam, vec = np.linalg.eigh(self._W)
+        keep = lam > 0.0
+        C = np.sqrt(lam[keep])[:, None] * vec[:, keep].T  # C'C = W (W is PSD)
+        blocks = [Ec / half[:, None], Exu, Eu, self._Gu_full @ Eu, C @ EY]
+        const = np.zeros(sum(b.shape[0] for b in blocks))
+        const[: len(mid)] = -mid / half
+        E = np.ascontiguousarray(np.hstack([np.vstack(blocks), const[:, None]]))
+        if not bool(np.isfinite(E).all()):
+            return None
+        m = Ec.shape[0]
+        self._E_rows = (m, m + Exu.shape[0], m + Exu.shape[0] + NU)
+        E.setflags(write=False)
+        return E
 
     def _problem(
         self, x: FloatArray, xr: FloatArray, ur: FloatArray, source: FloatArray | None = None
@@ -571,6 +629,13 @@ class TubeMPC:
         """
         x, xr, ur = self._check(x_measured, x_ref_window, u_ref_window)
         self.step_count += 1
+        if source is not None and self._E is not None:
+            got = self._explicit(x, source)
+            if got is not None:
+                if keep_out:
+                    got = self._keep_out(x, xr, ur, None, None, got, keep_out, source)
+                self.consecutive_fallbacks = 0
+                return got
         # One sum settles nearly every step (a NaN or inf anywhere makes it non-finite); only
         # a non-finite sum is looked at element by element (finite values whose sum overflows).
         if math.isfinite(float(x.sum()) + float(xr.sum()) + float(ur.sum())) or (
@@ -584,20 +649,49 @@ class TubeMPC:
         if res.status is SolveStatus.OPTIMAL and res.solution is not None:
             out = self._from_solution(x, xr, ur, res, yoff)
             if out is not None and keep_out:
-                out = self._keep_out(x, xr, ur, prob, yoff, out, keep_out)
+                out = self._keep_out(x, xr, ur, prob, yoff, out, keep_out, source)
             if out is not None:
                 self.consecutive_fallbacks = 0
                 return out
             res = replace(res, status=SolveStatus.FAILED, solution=None)
         return self._fallback(x, xr, ur, res)
 
+    def _explicit(self, x: FloatArray, source: FloatArray) -> MPCResult | None:
+        """The step by :meth:`_explicit_map`'s law when ``x`` and ``source`` lie in its region
+        (every row of (15) met by the unconstrained minimiser), else None (then the QP)."""
+        assert self._E is not None
+        e = self._E @ np.concatenate((x, source, _ONE))
+        m, mp, mu = self._E_rows
+        # False for a NaN anywhere; a NaN or inf beyond the rows shows in the sum.
+        if not (float(np.abs(e[:m]).max(initial=0.0)) <= 1.0 and math.isfinite(float(e.sum()))):
+            return None
+        n = self.N
+        nD = (n + 1) * NX
+        x_hat = e[m:m + nD].reshape(n + 1, NX)
+        u_hat = e[m + nD:mp].reshape(n, NU)
+        ng = self._Gu_full.shape[0]
+        # _clip's radial scaling, its polygon values read off the product.
+        sc = float(e[mu:mu + ng].max()) / self.config.a_max
+        u = e[mp:mu] / sc if sc > 1.0 else e[mp:mu].copy()
+        cy = e[mu + ng:]
+        self._plan = (x_hat, u_hat)
+        self._shifts = 0
+        self.explicit_steps += 1
+        return MPCResult(
+            applied_u=u, x_hat0=x_hat[0].copy(), u_hat=u_hat, x_hat=x_hat,
+            status=SolveStatus.OPTIMAL, solve_time_s=0.0, fallback=False,
+            qp_status=SolveStatus.OPTIMAL, iterations=0, active=(), cost=float(cy @ cy))
+
     def _keep_out(
-        self, x: FloatArray, xr: FloatArray, ur: FloatArray, prob: QPProblem, yoff: FloatArray,
-        out: MPCResult, keep: Sequence[KeepOut],
+        self, x: FloatArray, xr: FloatArray, ur: FloatArray, prob: QPProblem | None,
+        yoff: FloatArray | None, out: MPCResult, keep: Sequence[KeepOut],
+        source: FloatArray | None = None,
     ) -> MPCResult:
         """``out`` if its plan stays out of every circle of ``keep``, else the plan of the QP
         with a half-plane for every step that can reach a circle (``out`` again, marked, when
-        that QP has no solution). A circle with a non-finite number is left out."""
+        that QP has no solution). A circle with a non-finite number is left out. ``prob`` and
+        ``yoff`` are the step's QP (:meth:`_problem`), made here when the step had none (its
+        plan came from :meth:`_explicit`)."""
         n, tau = self.N, self.config.tau
         # x^_1..x^_N positions as one flat list of plain floats: x1, y1, x2, y2, ...
         flat: list[float] = out.x_hat[1:, ::2].ravel().tolist()
@@ -629,6 +723,8 @@ class TubeMPC:
         if not inside:
             return out
         self.keep_out_solves += 1
+        if prob is None or yoff is None:
+            prob, yoff = self._problem(x, xr, ur, source)
         c = np.stack([k.centres(n, tau)[1:] for k in good])  # (k, N, 2), steps 1..N
         radii = np.array([k.radius_m for k in good])
         # The rows: the steps whose x~_j is within the box's reach of a circle, the normal

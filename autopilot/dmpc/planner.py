@@ -9,7 +9,6 @@ plus the inner loop's measured tracking error (``DMPC_DELTA_TRK``), computed at 
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -85,8 +84,9 @@ class DmpcPlanner:
         # what B admits, so the first reference steps are flyable.
         step_len = min(max(speed, self.wcfg.v_min_m_s), self.wcfg.v_max_m_s) * self.tau
         u = np.array([math.cos(heading), math.sin(heading)])
-        self.window: deque[np.ndarray] = deque(
-            (z0 + k * step_len * u for k in range(self.N)), maxlen=self.N + 1)
+        # z~(t..t+N-1), (N, 2): one array, so a step makes the window of N + 1 points with one
+        # call (a deque of N arrays took a call per point to become one).
+        self.window: np.ndarray = z0 + (step_len * np.arange(self.N))[:, None] * u
         self.gen = WaypointGenerator(self.wcfg, uav_id, self.window[-1], heading)
         self.gen.z_prev2 = self.window[-2].copy() if self.N > 1 else z0 - step_len * u
         x_ref0 = np.array([z0[0], step_len / self.tau * u[0], z0[1], step_len / self.tau * u[1]])
@@ -220,7 +220,7 @@ class DmpcPlanner:
                     want = math.atan2(aim[1], aim[0])
                     h += max(-d_turn, min(d_turn, geo.wrap_pi(want - h)))
             pts.append(pts[-1] + v * self.tau * geo.unit(h))
-        self.window = deque(pts, maxlen=self.N + 1)
+        self.window = np.array(pts)
         self.gen.z_prev = self.window[-1].copy()
         self.gen.z_prev2 = self.window[-2].copy() if self.N > 1 else z0 - v * self.tau * geo.unit(h)
         h0 = math.atan2(*(self.window[1] - z0)[::-1]) if self.N > 1 else h
@@ -247,12 +247,11 @@ class DmpcPlanner:
                            goal_ne_m=None if goal_ne_m is None else np.asarray(goal_ne_m, float),
                            neighbours=neighbours, obstacles=obstacles, formation=formation,
                            region_z=region)
-        self.window.append(self.gen.z_prev.copy())
-        z = np.array(self.window)
+        z = np.vstack((self.window, self.gen.z_prev))  # z~(t..t+N)
         ref = self.sref.step(z)
         res = self.mpc.step(x, ref.x, ref.u, ref.source,
                             keep_out=self.keep_out(t_s, x, obstacles) if obstacles else ())
-        self.window.popleft()
+        self.window = z[1:]
         self.steps += 1
         u = res.applied_u
         x_ok = math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())

@@ -409,6 +409,16 @@ def formation_error(
     return np.asarray(np.linalg.norm(d, axis=-1), dtype=float)
 
 
+def obstacle_centre_xy(obs: Obstacle, t_s: float) -> tuple[float, float]:
+    """:func:`obstacle_centre` as two floats (no array for the constant-velocity case)."""
+    if not obs.track_ne_m:
+        dt = max(0.0, t_s - obs.time_s)
+        (cx, cy), (vx, vy) = obs.centre_ne_m, obs.velocity_ne_m_s
+        return float(cx + dt * vx), float(cy + dt * vy)
+    c = obstacle_centre(obs, t_s)
+    return float(c[0]), float(c[1])
+
+
 def obstacle_centre(obs: Obstacle, t_s: float) -> Array:
     """Centre of ``obs`` at time ``t_s``: constant velocity, or along its waypoint track."""
     dt = max(0.0, t_s - obs.time_s)
@@ -940,13 +950,12 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
                                core + travel + 0.5 * (cfg.delta_m + nb.delta_m),
                                core + travel))
     for ob in obstacles:
-        oc = obstacle_centre(ob, inp.point_time_s)
-        ob_before = obstacle_centre(ob, inp.point_time_s - cfg.tau_s)
-        c = (float(oc[0]) - px, float(oc[1]) - py)
+        ox_, oy_ = obstacle_centre_xy(ob, inp.point_time_s)
+        bx_, by_ = obstacle_centre_xy(ob, inp.point_time_s - cfg.tau_s)
+        c = (ox_ - px, oy_ - py)
         d = ob.radius_m + cfg.r_uav_m + cfg.delta_m + obstacle_speed(ob) * cfg.tau_s
         hazards.append(_Hazard(f"1b:obs{ob.obstacle_id}", c[0], c[1], d, cfg.edges_obs, True,
-                               float(oc[0] - ob_before[0]), float(oc[1] - ob_before[1]),
-                               d, ob.radius_m + cfg.r_uav_m))
+                               ox_ - bx_, oy_ - by_, d, ob.radius_m + cfg.r_uav_m))
     n_near = sum(not hz.is_obstacle for hz in hazards)
     # Our own last step (the relative motion decides; at full speed when unknown).
     own = (spx, spy) if step_ok and step_len > 1e-6 else (d_hi * math.cos(theta),
@@ -959,10 +968,19 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
     # --- (1d)
     rows_z = _Rows()
     if inp.region_z is not None:
-        Hz, hz_ = (np.asarray(a, dtype=float) for a in inp.region_z)
-        if (Hz.ndim == 2 and Hz.shape[1] == 2 and hz_.shape == (Hz.shape[0],)
-                and (math.isfinite(float(Hz.sum()) + float(hz_.sum())) or _finite(Hz, hz_))):
-            rows_z = _Rows.of(Hz, hz_ - Hz @ p, _z_labels(Hz.shape[0]))
+        Hz = np.asarray(inp.region_z[0], dtype=float)
+        hz_ = np.asarray(inp.region_z[1], dtype=float)
+        if Hz.ndim == 2 and Hz.shape[1] == 2 and hz_.shape == (Hz.shape[0],):
+            # Moved to p in plain floats: two dozen rows cost less than four array calls.
+            g_z: list[tuple[float, float]] = [(a, b) for a, b in Hz.tolist()]
+            h_z = [hv - (a * px + b * py) for (a, b), hv in zip(g_z, hz_.tolist(), strict=True)]
+            tot = 0.0  # one sum: finite unless a NaN or inf is somewhere (or it overflows)
+            for (a, b), hv in zip(g_z, h_z, strict=True):
+                tot += a + b + hv
+            if math.isfinite(tot) or _finite(Hz, hz_):
+                rows_z = _Rows(g_z, h_z, list(_z_labels(Hz.shape[0])))
+            else:
+                notes.append("1d:invalid")
         else:
             notes.append("1d:invalid")
 
@@ -1471,7 +1489,7 @@ def _max_turn_in(G: Sequence[tuple[float, float]], h: Sequence[float], theta: fl
     return best
 
 
-def _meets(rows: Sequence[tuple[Sequence[float], float]], a: float) -> bool:
+def _meets(rows: list[tuple[tuple[float, float], float]], a: float) -> bool:
     """Whether the ray at heading ``a`` passes :func:`_ray_interval`'s tests."""
     return _ray_interval(rows, math.cos(a), math.sin(a)) is not None
 
@@ -1494,11 +1512,12 @@ def _clearance(points: Array, hazards: Sequence[_Hazard], tier: int = 0) -> Arra
     return np.asarray(dist.min(axis=1), dtype=float)
 
 
-def _ray_interval(rows: Sequence[tuple[Sequence[float], float]], u0: float, u1: float
+def _ray_interval(rows: list[tuple[tuple[float, float], float]], u0: float, u1: float
                   ) -> tuple[float, float] | None:
     """``[t_lo, t_hi]`` of ``t u`` (from the previous point) inside the rows ``g . w <= h``
     (``(g, h)`` pairs), or None when the ray misses them. Plain floats: :func:`_max_turn_in`
-    tests ~10 rays a step."""
+    tests ~10 rays a step. A list of pairs of floats, typed so: compiled, each row is read
+    as two C doubles, where a generic sequence was unpacked object by object."""
     lo, hi = 0.0, math.inf
     for (g0, g1), hv in rows:
         gu = g0 * u0 + g1 * u1

@@ -217,6 +217,48 @@ def test_qp_data_from_the_reference_layers_input_equal_those_from_its_window(fre
         mpc.bind_reference(np.zeros((3, 48)))
 
 
+@pytest.mark.parametrize("free", [True, False])
+def test_explicit_region_gives_the_qps_plan_exactly_where_no_row_is_active(free):
+    """A step given the reference layer's input takes the unconstrained law (one product, no
+    solve) exactly when the QP's optimum has no active row, and gives the QP's plan, input and
+    cost there; elsewhere the QP, as before. States from on the reference to far off it, and a
+    keep-out circle on the way in some steps (the explicit plan then goes to the QP too)."""
+    cfg = dataclasses.replace(DMPCConfig(), free_initial_state=free)
+    a, b = TubeMPC(cfg), TubeMPC(cfg)
+    sr = StateReference(a.model, cfg.reference, [3000.0, 30.0, -1200.0, 0.0], n=N)
+    a.bind_reference(sr.window_map(N))
+    rng = np.random.default_rng(7)
+    explicit_expected = 0
+    for t in range(300):
+        k = np.arange(t, t + N + 1, dtype=float)
+        # A straight leg, then a gentle curve (0.1 m/s^2 across the track) from t = 150.
+        z = np.column_stack([3000.0 + 30.0 * k,
+                             -1200.0 + 0.05 * np.maximum(k - 150.0, 0.0) ** 2])
+        w = sr.step(z)
+        x = w.x[0] + rng.normal(scale=[3.0, 1.5, 3.0, 1.5]) * rng.choice([0.0, 0.1, 1.0, 4.0])
+        keep = [KeepOut((float(w.x[8, 0]), float(w.x[8, 2]) + 20.0), (0.0, 0.0), 30.0)] \
+            if t % 10 == 0 else []
+        before = a.explicit_steps
+        ra = a.step(x, w.x, w.u, w.source, keep_out=keep)
+        a.reset()  # both cold: the QP's warm start must not tell them apart
+        rb = b.step(x, w.x, w.u, keep_out=keep)
+        b.reset()
+        assert ra.status is rb.status and ra.keep_out_rows == rb.keep_out_rows
+        if not keep:
+            unconstrained = rb.status is SolveStatus.OPTIMAL and rb.active == ()
+            explicit_expected += unconstrained
+            assert (a.explicit_steps > before) == unconstrained, (t, rb.status, rb.active)
+        assert np.allclose(ra.applied_u, rb.applied_u, rtol=1e-9, atol=1e-9)
+        assert np.allclose(ra.x_hat, rb.x_hat, rtol=1e-12, atol=1e-7)
+        assert np.allclose(ra.u_hat, rb.u_hat, rtol=1e-9, atol=1e-9)
+        assert (ra.cost is None and rb.cost is None) or ra.cost == pytest.approx(
+            rb.cost, rel=1e-7, abs=1e-7)
+    # Both ways taken often: the region is neither empty nor everything.
+    assert 50 <= explicit_expected <= 250, explicit_expected
+    nan = a.step(np.full(4, np.nan), w.x, w.u, w.source)
+    assert nan.fallback and a.explicit_steps >= explicit_expected
+
+
 def test_reported_cost_is_the_cost_15_of_the_plan():
     cfg = DMPCConfig(dz=20.0)
     mpc = TubeMPC(cfg)
