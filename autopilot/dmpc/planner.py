@@ -239,9 +239,13 @@ class DmpcPlanner:
         """
         t0 = self._clock() if self._clock else 0.0
         x = np.asarray(x_measured, dtype=float).reshape(4)
-        if self.reinit_m > 0.0 and bool(np.isfinite(x).all()) and float(np.hypot(
-                x[0] - self.window[0][0], x[2] - self.window[0][1])) > self.reinit_m:
-            self.reinitialise(x, self.target(goal_ne_m, neighbours, formation))
+        x0, x1, x2, x3 = x.tolist()  # plain floats for the few numbers read one by one
+        # One sum settles it unless a NaN or inf is there (or finite values overflow it).
+        x_ok = math.isfinite(x0 + x1 + x2 + x3) or bool(np.isfinite(x).all())
+        if self.reinit_m > 0.0 and x_ok:
+            w0, w1 = self.window[0].tolist()
+            if math.hypot(x0 - w0, x2 - w1) > self.reinit_m:
+                self.reinitialise(x, self.target(goal_ne_m, neighbours, formation))
         region = self.mpc.reference_point_set(self.gen.z_prev, self.gen.z_prev2)
         wp = self.gen.step(t_s + self.N * self.tau,
                            goal_ne_m=None if goal_ne_m is None else np.asarray(goal_ne_m, float),
@@ -253,13 +257,12 @@ class DmpcPlanner:
                             keep_out=self.keep_out(t_s, x, obstacles) if obstacles else ())
         self.window = z[1:]
         self.steps += 1
-        u = res.applied_u
-        x_ok = math.isfinite(float(x.sum())) or bool(np.isfinite(x).all())
-        pos = (float(x[0]), float(x[2])) if x_ok else (math.nan, math.nan)
-        vel = (float(x[1]), float(x[3])) if x_ok else (math.nan, math.nan)
+        u0, u1 = res.applied_u.tolist()
+        pos = (x0, x2) if x_ok else (math.nan, math.nan)
+        vel = (x1, x3) if x_ok else (math.nan, math.nan)
         plan = self.gen.plan(t_s, t_s + self.N * self.tau,
-                             position_ne_m=np.array(pos) if math.isfinite(pos[0]) else None,
-                             velocity_ne_m_s=np.array(vel) if math.isfinite(vel[0]) else None)
+                             position_ne_m=pos if math.isfinite(pos[0]) else None,
+                             velocity_ne_m_s=vel if math.isfinite(vel[0]) else None)
         form_err = math.nan
         if formation is not None and formation.slot(self.uav_id) is not None:
             leader = next((n for n in neighbours if n.uav_id == formation.leader_id), None)
@@ -275,10 +278,10 @@ class DmpcPlanner:
         status = DmpcStatus(
             uav_id=self.uav_id, time_s=t_s,
             position_ne_m=_finite2(pos), velocity_ne_m_s=_finite2(vel),
-            reference_point_ne_m=(float(z[0][0]), float(z[0][1])),
-            new_point_ne_m=(float(wp.point[0]), float(wp.point[1])),
+            reference_point_ne_m=_pair(z[0].tolist()),
+            new_point_ne_m=_pair(wp.point.tolist()),
             planned_ne_m=tuple(map(tuple, res.x_hat[:, ::2].tolist())),  # (x, y) of [x vx y vy]
-            accel_cmd_ne_m_s2=(float(u[0]), float(u[1])),
+            accel_cmd_ne_m_s2=(u0, u1),
             tube_extent_m=self.tube_extent_m, delta_m=self.delta_m,
             waypoint_status=wp.status.name, mpc_status=res.status.name,
             waypoint_solve_s=float(wp.solve_time_s), mpc_solve_s=float(res.solve_time_s),
@@ -286,7 +289,11 @@ class DmpcPlanner:
             stale_neighbours=stale, formation_error_m=_finite(form_err),
             keep_out_rows=res.keep_out_rows,
         )
-        return PlannerStep((float(u[0]), float(u[1])), plan, status, wp, res)
+        return PlannerStep((u0, u1), plan, status, wp, res)
+
+
+def _pair(v: list[float]) -> tuple[float, float]:
+    return (v[0], v[1])
 
 
 def _finite(v: float) -> float:

@@ -637,16 +637,18 @@ class _StepQP:
         return _Prefix(list(G), list(h), st)
 
     def solve(self, pre: _Prefix, G: Sequence[tuple[float, float]] = (),
-              h: Sequence[float] = ()) -> Array | None:
-        """The optimum over the rows of ``pre`` and ``G w <= h``; None if infeasible or failed."""
+              h: Sequence[float] = ()) -> tuple[float, float] | None:
+        """The optimum over the rows of ``pre`` and ``G w <= h``; None if infeasible or failed.
+        Two floats: a stage compares several of them by cost before it keeps one."""
         if self.planar is None or pre.state is None:
             Ga = np.array([*pre.G, *G], dtype=np.float64).reshape(-1, 2)
             ha = np.array([*pre.h, *h], dtype=np.float64)
-            return _solve_qp(self.P, self.q, *_needed(Ga, ha, self.r_b), self.solver, self.clock)
+            w = _solve_qp(self.P, self.q, *_needed(Ga, ha, self.r_b), self.solver, self.clock)
+            return None if w is None else (float(w[0]), float(w[1]))
         t0 = self.planar.clock()
         z = self.planar.point(self.planar.add_rows(pre.state, self._rows(G, h, len(pre.G))))
         self.clock[0] += self.planar.clock() - t0
-        return None if z is None else np.array(z)
+        return z
 
 
 @dataclass(frozen=True, slots=True)
@@ -701,15 +703,15 @@ class _Stages:
         # Slices by (look_obs, look_e), with whether none of their look-ahead rows can bind.
         self.slice_cache: dict[tuple[bool, bool], tuple[list[_Rows], bool]] = {}
 
-    def cost(self, w: Array) -> float:
+    def cost(self, w: tuple[float, float]) -> float:
         """The cost of (2)/(3) at ``w`` (``c = (p00, p01, p11, q0, q1)``)."""
         p00, p01, p11, q0, q1 = self.c
-        w0, w1 = w.tolist()
+        w0, w1 = w
         return 0.5 * (p00 * w0 * w0 + 2.0 * p01 * w0 * w1 + p11 * w1 * w1) + q0 * w0 + q1 * w1
 
     def solve(
         self, rows: _Rows, look_obs: bool, look_e: bool, look_vo: bool, soft: bool = False
-    ) -> tuple[Array, _Rows] | None:
+    ) -> tuple[tuple[float, float], _Rows] | None:
         """The stage's QP over ``rows``, with the look-ahead rows it asks for: ``(w, the rows
         that count)``, or None when infeasible."""
         rows_ = rows
@@ -749,7 +751,7 @@ class _Stages:
             return None if w is None else (w, both)
         # The cheapest slice: (cost, w, its rows, how many of them count: a soft slice keeps
         # only its two direction rows hard). Its rows are joined once, at the end.
-        best: tuple[float, Array, _Rows, int] | None = None
+        best: tuple[float, tuple[float, float], _Rows, int] | None = None
         for extra in slices:
             if soft and len(extra.labels) > 2:
                 # The look-ahead rows (not the slice's two direction rows) with one slack,
@@ -1131,15 +1133,15 @@ def waypoint_step(cfg: WaypointConfig, inp: WaypointInput) -> WaypointResult:
         for status, rows, lo_, le_, lv_, so_ in stages:
             got = by_stage.solve(rows, lo_, le_, lv_, so_)
             if got is not None:
-                w, used = got
-                w0, w1 = w.tolist()
+                (w0, w1), used = got
                 thr = -1e-5 * (1.0 + max(map(abs, used.h), default=0.0))
                 act = tuple(lab for lab, (g0, g1), hv in zip(used.labels, used.G, used.h,
                                                              strict=True)
                             if g0 * w0 + g1 * w1 - hv > thr)
-                return WaypointResult(status, p + w, qp_time[0], act,
-                                       n_constraints, target.copy() if target is not None
-                                       else p + w, tuple(notes), n_near)
+                pt = np.array([px + w0, py + w1])  # p + w
+                return WaypointResult(status, pt, qp_time[0], act, n_constraints,
+                                      target.copy() if target is not None else pt.copy(),
+                                      tuple(notes), n_near)
     else:
         notes.append("cost:no_target")
 
@@ -1410,7 +1412,8 @@ def _needed(G: Array, h: Array, r_b: float) -> tuple[Array, Array]:
 
 
 def _solve_soft(P: Array, q: Array, rows: _Rows, soft: _Rows, solver: QPSolver,
-                clock: list[float], weight: float, r_b: float) -> tuple[Array, float] | None:
+                clock: list[float], weight: float, r_b: float
+                ) -> tuple[tuple[float, float], float] | None:
     """``min 1/2 w'Pw + q'w + 1/2 weight s^2`` with ``rows`` hard, the first two rows of ``soft``
     hard (a slice's direction limits) and the rest ``<= h + s``, ``s >= 0``. Returns (w, s).
 
@@ -1434,12 +1437,12 @@ def _solve_soft(P: Array, q: Array, rows: _Rows, soft: _Rows, solver: QPSolver,
     x = _solve_qp(P3, q3, G3, h3, solver, clock)
     if x is None:
         return None
-    return np.asarray(x[:2], dtype=float), max(0.0, float(x[2]))
+    return (float(x[0]), float(x[1])), max(0.0, float(x[2]))
 
 
 def _solve_soft_planar(planar: PlanarSolver, c: tuple[float, float, float, float, float],
                        rows: _Rows, soft: _Rows, clock: list[float], weight: float, r_b: float
-                       ) -> tuple[Array, float] | None:
+                       ) -> tuple[tuple[float, float], float] | None:
     """:func:`_solve_soft` by the exact planar method (:meth:`PlanarSolver.solve_soft`), in
     plain floats: ``c = (p00, p01, p11, q0, q1)`` the step's cost, rows that hold everywhere
     in B (radius ``r_b``) left out as there."""
@@ -1453,7 +1456,7 @@ def _solve_soft_planar(planar: PlanarSolver, c: tuple[float, float, float, float
     clock[0] += planar.clock() - t0
     if got is None:
         return None
-    return np.array([got[0], got[1]]), got[2]
+    return (got[0], got[1]), got[2]
 
 
 def _max_turn_in(G: Sequence[tuple[float, float]], h: Sequence[float], theta: float,
@@ -1712,21 +1715,23 @@ class WaypointGenerator:
         self.last = res
         return res
 
-    def plan(self, time_s: float, point_time_s: float, position_ne_m: Array | None = None,
-             velocity_ne_m_s: Array | None = None) -> NeighbourPlan:
+    def plan(self, time_s: float, point_time_s: float,
+             position_ne_m: Array | Sequence[float] | None = None,
+             velocity_ne_m_s: Array | Sequence[float] | None = None) -> NeighbourPlan:
         """The :class:`NeighbourPlan` to publish after :meth:`step` (``point_time_s`` of the
-        newest point)."""
-        step = self.z_prev - self.z_prev2
-        pos = self.z_prev if position_ne_m is None else np.asarray(position_ne_m, dtype=float)
-        vel = step / self.cfg.tau_s if velocity_ne_m_s is None else np.asarray(velocity_ne_m_s)
+        newest point). Plain floats: the message holds floats, and a two-vector in numpy
+        costs more in calls than in arithmetic."""
+        z0, z1 = self.z_prev.tolist()
+        q0, q1 = self.z_prev2.tolist()
+        s0, s1 = z0 - q0, z1 - q1
+        pos = (z0, z1) if position_ne_m is None else (float(position_ne_m[0]),
+                                                      float(position_ne_m[1]))
+        vel = (s0 / self.cfg.tau_s, s1 / self.cfg.tau_s) if velocity_ne_m_s is None else (
+            float(velocity_ne_m_s[0]), float(velocity_ne_m_s[1]))
         return NeighbourPlan(
-            uav_id=self.uav_id, time_s=time_s,
-            position_ne_m=(float(pos[0]), float(pos[1])),
-            velocity_ne_m_s=(float(vel[0]), float(vel[1])),
-            planned_point_ne_m=(float(self.z_prev[0]), float(self.z_prev[1])),
-            point_time_s=point_time_s,
-            planned_step_ne_m=(float(step[0]), float(step[1])),
-            delta_m=self.cfg.delta_m, radius_m=self.cfg.r_uav_m,
+            uav_id=self.uav_id, time_s=time_s, position_ne_m=pos, velocity_ne_m_s=vel,
+            planned_point_ne_m=(z0, z1), point_time_s=point_time_s,
+            planned_step_ne_m=(s0, s1), delta_m=self.cfg.delta_m, radius_m=self.cfg.r_uav_m,
         )
 
     @property

@@ -25,6 +25,7 @@ Two choices, both documented in docs/dmpc.md:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -225,7 +226,9 @@ class StateReference:
         """Produce the window for z~(t..t+N) and advance the state by one outer step."""
         zz = np.asarray(z, dtype=float)
         s = np.concatenate([self.state.x, self.state.e, zz.reshape(-1)])
-        if zz.ndim != 2 or zz.shape[1] != NZ or zz.shape[0] < 2 or not np.isfinite(s).all():
+        # One sum settles finiteness unless a NaN or inf is there (or finite values overflow).
+        if zz.ndim != 2 or zz.shape[1] != NZ or zz.shape[0] < 2 or not (
+                math.isfinite(float(s.sum())) or bool(np.isfinite(s).all())):
             # The loop: it checks the shape, and keeps a NaN to the outputs it reaches (in the
             # product it would reach every one).
             out = reference_window(self.model, self.gain, self.state, zz, self.cfg.feedforward)
