@@ -31,6 +31,10 @@ Constraints (all linear, all support-function based, see :mod:`autopilot.dmpc.tu
   infeasible, the plan without them stands (counted).
 
 Applied input (19): ``u = u^(t|t) + K (x(t) - x^(t))``, clipped into U as a last guard.
+
+Where the QP's unconstrained minimiser meets every row (most steps), the step is one product
+with a matrix built once (:meth:`TubeMPC._explicit_map`): the region of the explicit MPC where
+the law is the unconstrained one. Elsewhere the QP is solved.
 """
 
 from __future__ import annotations
@@ -81,7 +85,8 @@ PARAMS = (
           "Facets of the input polygon U (even; 4 = box |ax|,|ay| <= A_MAX)", int),
     Param("DMPC_SOLVER", 0, "", 0, 3,
           "QP back end: 0 daqp (persistent), 1 proxsuite (persistent), 2 qpsolvers:daqp, "
-          "3 qpsolvers:proxqp", int),
+          "3 qpsolvers:proxqp (a step whose unconstrained optimum meets every row needs none: "
+          "docs/dmpc.md)", int),
     Param("DMPC_ZACC_FRAC", 0.5, "", 0.01, 1.0,
           "Set Z (1d): the next reference point's second difference stays within this fraction "
           "of the tightened input bound"),
