@@ -1509,8 +1509,10 @@ def _clearance(points: Array, hazards: Sequence[_Hazard], tier: int = 0) -> Arra
     ``tier`` picks the radii (see :data:`_TIERS`): 0 the full radii of (5) and (8)."""
     if not hazards:
         return np.full(points.shape[0], np.inf)
-    C = np.vstack([hz.centre for hz in hazards])
-    D = np.asarray([_tier_radius(hz, tier) for hz in hazards])
+    # One array from the floats (``hz.centre`` makes an array per hazard: the fallback calls
+    # this some eight times a step).
+    C = np.array([(hz.cx, hz.cy) for hz in hazards])
+    D = np.array([_tier_radius(hz, tier) for hz in hazards])
     dist = np.linalg.norm(points[:, None, :] - C[None, :, :], axis=2) - D[None, :]
     return np.asarray(dist.min(axis=1), dtype=float)
 
@@ -1586,7 +1588,7 @@ def _fallback(
             m = scale * _turn_margins(n, hd, hd, r_turn)
             out = np.minimum(out, points @ n - c - m)
         return out
-    nearest = min(hazards, key=lambda hz: float(np.hypot(*hz.centre)) - hz.radius)
+    nearest = min(hazards, key=lambda hz: float(np.hypot(hz.cx, hz.cy)) - hz.radius)
     ut = geo.unit(theta)
     cross = float(ut[0] * nearest.centre[1] - ut[1] * nearest.centre[0])
     # Hazard to the right (cross > 0, angles grow from north to east) -> turn left; dead ahead
