@@ -675,9 +675,7 @@ class TubeMPC:
         x_hat = e[m:m + nD].reshape(n + 1, NX)
         u_hat = e[m + nD:mp].reshape(n, NU)
         ng = self._Gu_full.shape[0]
-        # _clip's radial scaling, its polygon values read off the product.
-        sc = float(e[mu:mu + ng].max()) / self.config.a_max
-        u = e[mp:mu] / sc if sc > 1.0 else e[mp:mu].copy()
+        u = self._scale_into_u(e[mp:mu], float(e[mu:mu + ng].max()))  # polygon values: E's
         cy = e[mu + ng:]
         self._plan = (x_hat, u_hat)
         self._shifts = 0
@@ -832,7 +830,12 @@ class TubeMPC:
         """Scale ``u`` radially into U (keeps its direction, i.e. the turn's sense)."""
         if not math.isfinite(float(u.sum())):
             return np.zeros(NU)
-        s = float((self._Gu_full @ u).max()) / self.config.a_max
+        return self._scale_into_u(u, float((self._Gu_full @ u).max()))
+
+    def _scale_into_u(self, u: FloatArray, g_max: float) -> FloatArray:
+        """``u`` scaled radially onto U when its largest polygon value ``g_max`` (``max Gu
+        u``) is beyond ``a_max``, else a copy."""
+        s = g_max / self.config.a_max
         return u / s if s > 1.0 else u.copy()
 
     def reset(self) -> None:

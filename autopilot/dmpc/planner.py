@@ -146,13 +146,7 @@ class DmpcPlanner:
             if ob.track_ne_m and not ref_mod._finite(ob.centre_ne_m, ob.time_s,
                                                      ob.track_speed_m_s, ob.track_ne_m):
                 continue
-            if ob.track_ne_m:
-                c0 = ref_mod.obstacle_centre(ob, t_s)
-                cx, cy = float(c0[0]), float(c0[1])
-            else:  # obstacle_centre's constant velocity in plain floats (every step, per obstacle)
-                age = max(0.0, t_s - ob.time_s)
-                cx = float(ob.centre_ne_m[0]) + float(ob.velocity_ne_m_s[0]) * age
-                cy = float(ob.centre_ne_m[1]) + float(ob.velocity_ne_m_s[1]) * age
+            cx, cy = ref_mod.obstacle_centre_xy(ob, t_s)
             # False for a NaN anywhere (centre, velocity, radius): such an obstacle is left out
             # here as layer 1 leaves it out. Its own travel over the horizon counts.
             if not math.hypot(cx - px, cy - py) <= r + reach + ref_mod.obstacle_speed(ob) \

@@ -519,11 +519,6 @@ class _Rows:
         self.h.append(float(hv))
         self.labels.append(label)
 
-    @staticmethod
-    def of(G: Array, h: Array, labels: Sequence[str]) -> _Rows:
-        """Rows from arrays ``G`` (m, 2) and ``h`` (m,)."""
-        return _Rows([(a, b) for a, b in G.tolist()], h.tolist(), list(labels))
-
     def extend(self, other: _Rows) -> None:
         self.G += other.G
         self.h += other.h
